@@ -1,0 +1,99 @@
+"""The model card: ``MODEL.json`` beside ``MODEL.onnx``, everything the service needs to run a model without torch.
+
+Written by ``grasp-export`` and read by the service's runtime and ``grasp-eval``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from service.decode import HEADS
+from service.preprocess import PreprocessSpec
+
+CARD_FORMAT = "grasp-model-card/1"
+
+
+class CardError(ValueError):
+    """A model card is missing, unreadable or inconsistent."""
+
+
+class OnnxInfo(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    file: str = Field(description="ONNX file name, relative to the card")
+    input: str = "input"
+    grasp_output: str = "grasp"
+    class_output: str | None = None
+    opset: int = 17
+    precision: Literal["fp32", "int8"] = "fp32"
+    sha256: str | None = None
+
+
+class ModelCard(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    format: str = CARD_FORMAT
+    name: str
+    version: str
+    description: str = ""
+    backbone: str
+    head: str
+    grid: int | None = None
+    categories: list[str] = Field(default_factory=list)
+    preprocess: dict[str, Any]
+    onnx: OnnxInfo
+    training: dict[str, Any] = Field(default_factory=dict)
+    evaluation: dict[str, Any] = Field(default_factory=dict)
+    parity: dict[str, Any] = Field(default_factory=dict)
+    created: str | None = None
+
+    def spec(self) -> PreprocessSpec:
+        return PreprocessSpec.from_dict(self.preprocess)
+
+    def check(self) -> ModelCard:
+        if self.head not in HEADS:
+            raise CardError(f"card head {self.head!r} is not one of {HEADS}")
+        if self.head == "multigrasp" and not self.grid:
+            raise CardError("a multigrasp card needs a grid size")
+        if bool(self.categories) != bool(self.onnx.class_output):
+            raise CardError("categories and onnx.class_output must be given together")
+        try:
+            self.spec()
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CardError(f"card preprocess entry is invalid: {exc}") from None
+        return self
+
+
+def card_path_for(onnx_path: str | Path) -> Path:
+    """``MODEL.onnx`` -> ``MODEL.json``."""
+    return Path(onnx_path).with_suffix(".json")
+
+
+def load_card(path: str | Path) -> ModelCard:
+    """Read and validate a card (``.json``, or the ``.onnx`` it sits beside)."""
+    p = Path(path)
+    if p.suffix == ".onnx":
+        p = card_path_for(p)
+    try:
+        raw = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise CardError(f"model card not found: {p}") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CardError(f"model card {p} is unreadable: {exc}") from None
+    try:
+        return ModelCard.model_validate(raw).check()
+    except ValidationError as exc:
+        raise CardError(f"model card {p} is invalid: {exc}") from None
+
+
+def save_card(card: ModelCard, path: str | Path) -> Path:
+    """Write a card atomically (write to a temporary file, then rename)."""
+    p = Path(path)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_text(json.dumps(card.model_dump(mode="json"), indent=2, sort_keys=False) + "\n")
+    tmp.replace(p)
+    return p

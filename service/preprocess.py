@@ -1,0 +1,369 @@
+"""RGB-D decoding and preprocessing: one implementation for training, evaluation and serving.
+
+Pipeline (DESIGN.md; Redmon & Angelova 2015, section IV):
+
+1. decode RGB (PNG/JPEG, 8-bit) and depth (16-bit PNG in millimetres,
+   float32 TIFF in metres, or ``.npy``), refusing images whose header
+   declares more than ``max_pixels`` before any pixel is decoded;
+2. invalid depth (0, negative, NaN, inf) becomes 0, as in the paper;
+3. centre crop: a square of ``crop_fraction`` of the short side (320 px of a
+   480 px-high Cornell image), placed without looking at any label;
+4. resize to ``input_size`` (224), still uint8;
+5. depth normalised to ``1..255`` inside the crop (near is bright; invalid
+   stays 0) and put in the blue channel (``rgd``) or as a fourth channel
+   (``rgbd``);
+6. float32 ``(x / 255 - mean) / std`` per channel, channels first.
+
+:class:`CropBox` maps grasps between network pixels and the pixels of the
+image that was sent, exactly as ``cv2.resize`` maps pixel centres.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from service.geometry import FloatArray, scale_params
+
+U8 = npt.NDArray[np.uint8]
+F32 = npt.NDArray[np.float32]
+
+LAYOUTS = ("rgd", "rgbd")
+DEFAULT_MAX_PIXELS = 4096 * 4096
+# ImageNet statistics for R and G; depth has its own (it is a spread 1..255 map).
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+DEPTH_MEAN, DEPTH_STD = 0.5, 0.25
+
+
+class ImageDecodeError(ValueError):
+    """The bytes are not an image of the kind expected. The message is safe to show a client."""
+
+
+class ImageTooLargeError(ImageDecodeError):
+    """The image declares more pixels than allowed (checked from its header, before decoding)."""
+
+
+@dataclass(frozen=True)
+class PreprocessSpec:
+    """What a model expects; stored in (and rebuilt from) the model card's ``preprocess`` entry."""
+
+    input_size: int = 224
+    crop_fraction: float = 2.0 / 3.0
+    layout: str = "rgd"
+    mean: tuple[float, ...] = (IMAGENET_MEAN[0], IMAGENET_MEAN[1], DEPTH_MEAN)
+    std: tuple[float, ...] = (IMAGENET_STD[0], IMAGENET_STD[1], DEPTH_STD)
+    depth_percentiles: tuple[float, float] = field(default=(1.0, 99.0))
+
+    def __post_init__(self) -> None:
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
+        n = self.channels
+        if len(self.mean) != n or len(self.std) != n:
+            raise ValueError(f"layout {self.layout!r} needs {n} mean/std values")
+        if not 0 < self.crop_fraction <= 1:
+            raise ValueError(f"crop_fraction must be in (0, 1], got {self.crop_fraction}")
+
+    @property
+    def channels(self) -> int:
+        return 3 if self.layout == "rgd" else 4
+
+    @classmethod
+    def for_layout(cls, layout: str, **kw: Any) -> PreprocessSpec:
+        if layout == "rgbd":
+            return cls(layout=layout, mean=(*IMAGENET_MEAN, DEPTH_MEAN), std=(*IMAGENET_STD, DEPTH_STD), **kw)
+        return cls(layout=layout, **kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["mean"], d["std"] = list(self.mean), list(self.std)
+        d["depth_percentiles"] = list(self.depth_percentiles)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PreprocessSpec:
+        return cls(
+            input_size=int(d["input_size"]),
+            crop_fraction=float(d["crop_fraction"]),
+            layout=str(d["layout"]),
+            mean=tuple(float(v) for v in d["mean"]),
+            std=tuple(float(v) for v in d["std"]),
+            depth_percentiles=tuple(float(v) for v in d.get("depth_percentiles", (1.0, 99.0))),  # type: ignore[arg-type]
+        )
+
+
+# --------------------------------------------------------------------------- decoding
+
+
+def _png_size(data: bytes) -> tuple[int, int] | None:
+    if data[:8] != b"\x89PNG\r\n\x1a\n" or len(data) < 24 or data[12:16] != b"IHDR":
+        return None
+    w, h = struct.unpack(">II", data[16:24])
+    return w, h
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    if data[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            i += 1
+            continue
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+            i += 1 if marker == 0xFF else 2
+            continue
+        seg_len = struct.unpack(">H", data[i + 2 : i + 4])[0]
+        # Start-of-frame markers carry the size (all SOFn but DHT/JPG/DAC).
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and i + 9 <= n:
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+            return w, h
+        i += 2 + seg_len
+    return None
+
+
+def _tiff_size(data: bytes) -> tuple[int, int] | None:
+    if data[:4] == b"II*\x00":
+        e = "<"
+    elif data[:4] == b"MM\x00*":
+        e = ">"
+    else:
+        return None
+    try:
+        (off,) = struct.unpack(e + "I", data[4:8])
+        (count,) = struct.unpack(e + "H", data[off : off + 2])
+        w = h = None
+        for k in range(count):
+            ent = data[off + 2 + 12 * k : off + 14 + 12 * k]
+            tag, typ = struct.unpack(e + "HH", ent[:4])
+            val = struct.unpack(e + ("H" if typ == 3 else "I"), ent[8:10] if typ == 3 else ent[8:12])[0]
+            if tag == 256:
+                w = val
+            elif tag == 257:
+                h = val
+        if w is None or h is None:
+            return None
+        return int(w), int(h)
+    except struct.error:
+        return None
+
+
+def declared_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` from a PNG, JPEG or TIFF header, or ``None`` when it can't be read."""
+    return _png_size(data) or _jpeg_size(data) or _tiff_size(data)
+
+
+def _check_declared(data: bytes, max_pixels: int, what: str) -> None:
+    size = declared_size(data)
+    if size is None:
+        return
+    w, h = size
+    if w <= 0 or h <= 0:
+        raise ImageDecodeError(f"{what}: image declares an empty size {w}x{h}")
+    if w * h > max_pixels:
+        raise ImageTooLargeError(f"{what}: image declares {w}x{h} pixels, more than the limit of {max_pixels}")
+
+
+def decode_rgb(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> U8:
+    """PNG/JPEG bytes -> ``(H, W, 3)`` uint8 RGB. Grey images are expanded; 16-bit or alpha are refused."""
+    if not data:
+        raise ImageDecodeError("rgb: empty image")
+    _check_declared(data, max_pixels, "rgb")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise ImageDecodeError("rgb: not a decodable PNG or JPEG image")
+    if img.dtype != np.uint8:
+        raise ImageDecodeError(f"rgb: expected 8-bit channels, got {img.dtype}")
+    return as_rgb(img[..., ::-1] if img.ndim == 3 else img, max_pixels=max_pixels, bgr=False)
+
+
+def as_rgb(img: npt.NDArray[Any], max_pixels: int = DEFAULT_MAX_PIXELS, bgr: bool = False) -> U8:
+    """Validate a decoded or raw image as ``(H, W, 3)`` uint8 RGB (grey -> 3 channels)."""
+    if img.dtype != np.uint8:
+        raise ImageDecodeError(f"rgb: expected uint8 pixels, got {img.dtype}")
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ImageDecodeError(f"rgb: expected 3 channels (H, W, 3), got shape {tuple(img.shape)}")
+    if img.shape[0] == 0 or img.shape[1] == 0:
+        raise ImageDecodeError("rgb: zero-sized image")
+    if img.shape[0] * img.shape[1] > max_pixels:
+        raise ImageTooLargeError(f"rgb: {img.shape[1]}x{img.shape[0]} pixels is more than {max_pixels}")
+    if bgr:
+        img = img[..., ::-1]
+    return np.ascontiguousarray(img)
+
+
+def decode_depth(data: bytes, depth_scale: float | None = None, max_pixels: int = DEFAULT_MAX_PIXELS) -> F32:
+    """Depth bytes -> ``(H, W)`` float32 metres, invalid pixels 0.
+
+    Formats: 16-bit PNG (millimetres unless ``depth_scale`` says otherwise:
+    metres per unit), float32 TIFF (metres), ``.npy`` (uint16 like PNG, float
+    like TIFF). ``depth_scale`` multiplies the stored values in every format.
+    """
+    if not data:
+        raise ImageDecodeError("depth: empty image")
+    if data[:6] == b"\x93NUMPY":
+        arr = _load_npy(data, max_pixels)
+    else:
+        _check_declared(data, max_pixels, "depth")
+        decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if decoded is None or decoded.size == 0:
+            raise ImageDecodeError("depth: not a decodable 16-bit PNG, float32 TIFF or .npy")
+        arr = np.asarray(decoded)
+    return as_depth(arr, depth_scale=depth_scale, max_pixels=max_pixels)
+
+
+def _load_npy(data: bytes, max_pixels: int) -> npt.NDArray[Any]:
+    import io
+
+    buf = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(buf)
+        shape, _fortran, dtype = np.lib.format._read_array_header(buf, version)  # type: ignore[attr-defined]
+    except Exception as exc:  # numpy raises ValueError or others on garbage headers
+        raise ImageDecodeError(f"depth: malformed .npy header ({exc})") from None
+    if dtype.hasobject:
+        raise ImageDecodeError("depth: .npy with Python objects is refused")
+    if int(np.prod(shape)) > max_pixels:
+        raise ImageTooLargeError(f"depth: .npy of shape {shape} is larger than {max_pixels} pixels")
+    buf.seek(0)
+    try:
+        return np.asarray(np.load(buf, allow_pickle=False))
+    except Exception as exc:
+        raise ImageDecodeError(f"depth: unreadable .npy ({exc})") from None
+
+
+def as_depth(arr: npt.NDArray[Any], depth_scale: float | None = None, max_pixels: int = DEFAULT_MAX_PIXELS) -> F32:
+    """Validate raw depth and convert to float32 metres with invalid pixels 0.
+
+    uint16 is millimetres (``depth_scale`` default 0.001); floats are metres
+    (default 1.0). A trailing channel axis of 1 is dropped.
+    """
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
+    if arr.ndim != 2:
+        raise ImageDecodeError(f"depth: expected one channel (H, W), got shape {tuple(arr.shape)}")
+    if arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ImageDecodeError("depth: zero-sized image")
+    if arr.shape[0] * arr.shape[1] > max_pixels:
+        raise ImageTooLargeError(f"depth: {arr.shape[1]}x{arr.shape[0]} pixels is more than {max_pixels}")
+    if arr.dtype == np.uint16:
+        scale = 0.001 if depth_scale is None else depth_scale
+    elif arr.dtype in (np.float32, np.float64):
+        scale = 1.0 if depth_scale is None else depth_scale
+    else:
+        raise ImageDecodeError(f"depth: expected uint16 (mm) or float32 (m), got {arr.dtype}")
+    if not np.isfinite(scale) or scale <= 0:
+        raise ImageDecodeError(f"depth: depth_scale must be a positive number, got {depth_scale}")
+    d = arr.astype(np.float32) * np.float32(scale)
+    return clean_depth(d)
+
+
+def clean_depth(depth: npt.NDArray[Any]) -> F32:
+    """Copy of ``depth`` as float32 with NaN, inf, zero and negative values set to 0."""
+    d = np.array(depth, dtype=np.float32, copy=True)
+    d[~np.isfinite(d) | (d < 0)] = 0.0
+    return d
+
+
+# --------------------------------------------------------------------------- crop geometry
+
+
+@dataclass(frozen=True)
+class CropBox:
+    """A square crop ``[x0, x0 + side) x [y0, y0 + side)`` resized to ``out_size``.
+
+    Pixel-centre convention of ``cv2.resize``: network pixel ``u`` covers the
+    crop pixels around ``(u + 0.5) * s - 0.5`` with ``s = side / out_size``.
+    """
+
+    x0: int
+    y0: int
+    side: int
+    out_size: int
+
+    @property
+    def scale(self) -> float:
+        """Image pixels per network pixel."""
+        return self.side / self.out_size
+
+    def to_image(self, params: npt.ArrayLike) -> FloatArray:
+        """Network-pixel grasps ``(..., 5)`` -> grasps in the sent image's pixels."""
+        s = self.scale
+        return scale_params(params, s, (self.x0 + 0.5 * s - 0.5, self.y0 + 0.5 * s - 0.5))
+
+    def to_network(self, params: npt.ArrayLike) -> FloatArray:
+        """Image-pixel grasps ``(..., 5)`` -> network pixels (inverse of :meth:`to_image`)."""
+        s = self.scale
+        return scale_params(params, 1.0 / s, ((0.5 - self.x0) / s - 0.5, (0.5 - self.y0) / s - 0.5))
+
+
+def center_crop_box(height: int, width: int, spec: PreprocessSpec) -> CropBox:
+    """The test-time crop: centred, ``crop_fraction`` of the short side. Never depends on labels."""
+    side = max(1, round(min(height, width) * spec.crop_fraction))
+    return CropBox(x0=(width - side) // 2, y0=(height - side) // 2, side=side, out_size=spec.input_size)
+
+
+def crop_box_at(cx: float, cy: float, height: int, width: int, spec: PreprocessSpec) -> CropBox:
+    """A crop of the test-time size centred near ``(cx, cy)``, clamped inside the image (augmentation)."""
+    side = max(1, round(min(height, width) * spec.crop_fraction))
+    x0 = int(np.clip(round(cx - side / 2), 0, width - side))
+    y0 = int(np.clip(round(cy - side / 2), 0, height - side))
+    return CropBox(x0=x0, y0=y0, side=side, out_size=spec.input_size)
+
+
+# --------------------------------------------------------------------------- channels
+
+
+def depth_to_u8(depth: npt.NDArray[np.float32], percentiles: tuple[float, float] = (1.0, 99.0)) -> U8:
+    """Metres -> uint8: valid pixels spread over ``1..255`` (near bright) between robust percentiles; invalid 0."""
+    valid = depth > 0
+    out = np.zeros(depth.shape, dtype=np.uint8)
+    if not valid.any():
+        return out
+    vals = depth[valid]
+    lo, hi = np.percentile(vals, percentiles)
+    span = max(float(hi - lo), 1e-6)
+    scaled = 255.0 - (np.clip(vals, lo, hi) - lo) * (254.0 / span)
+    out[valid] = scaled.astype(np.uint8)
+    return out
+
+
+def crop_resize(rgb: U8, depth: F32, box: CropBox, spec: PreprocessSpec) -> U8:
+    """Crop first, then resize and combine: ``(H, W, 3)`` uint8 + ``(H, W)`` metres -> ``(S, S, C)`` uint8."""
+    if rgb.shape[:2] != depth.shape[:2]:
+        raise ImageDecodeError(f"rgb is {rgb.shape[1]}x{rgb.shape[0]} but depth is {depth.shape[1]}x{depth.shape[0]}")
+    sl = (slice(box.y0, box.y0 + box.side), slice(box.x0, box.x0 + box.side))
+    size = (spec.input_size, spec.input_size)
+    rgb_c: U8 = np.asarray(cv2.resize(rgb[sl], size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+    # Nearest keeps holes as holes instead of blending them into the surface.
+    depth_c: F32 = np.asarray(
+        cv2.resize(np.ascontiguousarray(depth[sl]), size, interpolation=cv2.INTER_NEAREST), dtype=np.float32
+    )
+    d8 = depth_to_u8(depth_c, spec.depth_percentiles)
+    if spec.layout == "rgd":
+        out = rgb_c.copy()
+        out[..., 2] = d8
+        return out
+    return np.concatenate([rgb_c, d8[..., None]], axis=2)
+
+
+def normalize(images: U8, spec: PreprocessSpec) -> F32:
+    """``(S, S, C)`` or ``(N, S, S, C)`` uint8 -> float32 channels-first, normalised per the spec."""
+    x = images.astype(np.float32) * np.float32(1.0 / 255.0)
+    x -= np.asarray(spec.mean, np.float32)
+    x *= np.asarray([1.0 / s for s in spec.std], np.float32)
+    return np.ascontiguousarray(np.moveaxis(x, -1, -3))
+
+
+def preprocess(rgb: U8, depth: F32, spec: PreprocessSpec) -> tuple[F32, CropBox]:
+    """Decoded RGB-D -> network input ``(C, S, S)`` float32 and the crop that maps results back."""
+    box = center_crop_box(rgb.shape[0], rgb.shape[1], spec)
+    return normalize(crop_resize(rgb, depth, box, spec), spec), box
