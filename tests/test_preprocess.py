@@ -102,7 +102,7 @@ def test_normalize_batch_layout() -> None:
 def test_center_crop_for_any_size(h: int, w: int, side: int) -> None:
     box = pp.center_crop_box(h, w, SPEC)
     assert box.side == side
-    assert 0 <= box.x0 and box.x0 + box.side <= w and 0 <= box.y0 and box.y0 + box.side <= h
+    assert box.x0 >= 0 and box.x0 + box.side <= w and box.y0 >= 0 and box.y0 + box.side <= h
     assert abs((box.x0 + box.side / 2) - w / 2) <= 0.5 and abs((box.y0 + box.side / 2) - h / 2) <= 0.5
 
 
