@@ -1,0 +1,111 @@
+"""Augmentation: labels move with the pixels, and the last step is the service's own crop."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.geometry import corners_to_params
+from service.preprocess import PreprocessSpec, center_crop_box, normalize, preprocess
+from training.data.augment import (
+    RGBD,
+    AugmentConfig,
+    AugmentParams,
+    apply_augment,
+    augment,
+    rotate,
+    sample_params,
+    test_view,
+)
+from training.data.cornell import find_cornell
+from training.data.records import Sample, load_sample
+
+SPEC = PreprocessSpec()
+
+
+@pytest.fixture(scope="module")
+def sample(cornell_root: Path) -> Sample:
+    return load_sample(find_cornell(cornell_root)[0])
+
+
+def expected_corners(corners: np.ndarray, p: AugmentParams, h: int, w: int, spec: PreprocessSpec) -> np.ndarray:
+    """The paper's transform computed independently: complex rotation about the centre, shift, crop, scale."""
+    z = corners[..., 0] + 1j * corners[..., 1]
+    c = (w - 1) / 2 + 1j * (h - 1) / 2
+    z = (z - c) * np.exp(1j * p.angle) + c + (p.dx + 1j * p.dy)
+    side = round(min(h, w) * spec.crop_fraction)
+    x0, y0 = (w - side) // 2, (h - side) // 2
+    k = spec.input_size / side
+    # cv2.resize maps pixel centres: u = (x - x0 + 0.5) * k - 0.5.
+    x = (z.real - x0 + 0.5) * k - 0.5
+    y = (z.imag - y0 + 0.5) * k - 0.5
+    return np.stack([x, y], axis=-1)
+
+
+def test_augmented_grasps_equal_the_transform_of_the_original(sample: Sample) -> None:
+    rng = np.random.default_rng(3)
+    h, w = sample.rgb.shape[:2]
+    for _ in range(5):
+        p = sample_params(rng)
+        assert abs(p.dx) <= 50 and abs(p.dy) <= 50 and -np.pi <= p.angle < np.pi
+        img, g = apply_augment(RGBD(sample.rgb, sample.depth), sample.grasps, p, SPEC)
+        assert img.shape == (224, 224, 3) and img.dtype == np.uint8
+        np.testing.assert_allclose(g, expected_corners(sample.grasps, p, h, w, SPEC), atol=1e-9)
+        # The grasp angle turns with the image.
+        d = corners_to_params(g)[:, 2] - corners_to_params(sample.grasps)[:, 2] - p.angle
+        assert np.allclose(np.mod(d + np.pi / 2, np.pi) - np.pi / 2, 0, atol=1e-9)
+
+
+def test_pixels_move_with_the_labels() -> None:
+    """A bright spot at a grasp centre ends up under the transformed grasp centre."""
+    h, w = 480, 640
+    yy, xx = np.mgrid[0:h, 0:w]
+    cx, cy = 400.0, 170.0
+    spot = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 4.0**2))
+    rgb = np.repeat((spot * 255).astype(np.uint8)[..., None], 3, axis=2)
+    depth = np.ones((h, w), np.float32)
+    grasp = np.array([[[cx - 10, cy - 5], [cx + 10, cy - 5], [cx + 10, cy + 5], [cx - 10, cy + 5]]])
+    p = AugmentParams(dx=-30.0, dy=25.0, angle=0.9)
+    img, g = apply_augment(RGBD(rgb, depth), grasp, p, SPEC)
+    peak = np.unravel_index(np.argmax(img[..., 0].astype(float)), img.shape[:2])
+    centre = g[0].mean(axis=0)
+    assert np.hypot(peak[1] - centre[0], peak[0] - centre[1]) < 1.5
+
+
+def test_rotation_keeps_depth_holes_as_holes(sample: Sample) -> None:
+    image = RGBD(sample.rgb, sample.depth.copy())
+    image.depth[100:140, 200:260] = 0.0
+    before = image.depth.copy()
+    out, _ = rotate(image, sample.grasps, 0.7)
+    # Nearest interpolation: every output depth is an input value (or 0 for the border), never a blend.
+    assert np.isin(np.unique(out.depth), np.unique(image.depth)).all()
+    assert (out.depth == 0).sum() > (image.depth == 0).sum()
+    # The hole's centre (319.5, 239.5) + R(0.7) (230 - 319.5, 120 - 239.5) lands at about (328, 90) and stays 0.
+    z = complex(230 - 319.5, 120 - 239.5) * np.exp(0.7j) + complex(319.5, 239.5)
+    assert out.depth[round(z.imag), round(z.real)] == 0.0
+    np.testing.assert_array_equal(image.depth, before)  # the input is not modified
+
+
+def test_test_view_is_the_service_preprocessing(sample: Sample) -> None:
+    img, g = test_view(sample, SPEC)
+    x, box = preprocess(sample.rgb, sample.depth, SPEC)
+    np.testing.assert_array_equal(normalize(img, SPEC), x)
+    assert box == center_crop_box(480, 640, SPEC)
+    # Same map as the CropBox the service uses to send grasps back.
+    back = box.to_image(corners_to_params(g))
+    np.testing.assert_allclose(back[:, :2], corners_to_params(sample.grasps)[:, :2], atol=1e-9)
+
+
+def test_augment_is_deterministic_and_keeps_grasps_inside(sample: Sample) -> None:
+    a = augment(sample, np.random.default_rng(7), SPEC)
+    b = augment(sample, np.random.default_rng(7), SPEC)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    c = augment(sample, np.random.default_rng(8), SPEC)
+    assert not np.array_equal(a[0], c[0])
+    for _ in range(10):
+        _, g = augment(sample, np.random.default_rng(_), SPEC, AugmentConfig(max_translation=50))
+        centres = g.mean(axis=1)
+        assert len(g) >= 1 and ((centres >= -0.5) & (centres < 223.5)).all()
