@@ -57,7 +57,7 @@ def decode_grasps(
     if head == "direct":
         if g.shape != (GRASP_VALUES,):
             raise ValueError(f"direct head output must have shape (6,), got {g.shape}")
-        params = _values_to_params(g[2:6], g[0:1], g[1:2], input_size)
+        params = _values_to_params(g[None, 2:6], g[0:1], g[1:2], input_size)
         return params, np.ones(1)
     if head == "multigrasp":
         if g.ndim != 3 or g.shape[0] != GRASP_VALUES + 1 or g.shape[1] != g.shape[2]:

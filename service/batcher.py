@@ -1,0 +1,258 @@
+"""Micro-batching of inference requests (after Ray Serve's ``@serve.batch``).
+
+Callers ``await batcher.submit(x, deadline)`` with one preprocessed sample
+``x`` of shape ``(C, S, S)``; one background task stacks up to
+``max_batch_size`` waiting samples into ``(N, C, S, S)``, runs the model once
+in a dedicated thread and hands each caller its own row of every output.
+
+Rules:
+
+* a batch is sent when it is full, or ``max_batch_delay_s`` after its
+  *oldest* request arrived, or at once when ``upstream()`` (requests still being
+  decoded, which would join soon) is 0: waiting then cannot fill the batch;
+* the queue is bounded: a full queue raises :class:`Overloaded` at once;
+* a request whose deadline passes while it waits is dropped (never run) and
+  gets :class:`DeadlineExceeded`;
+* one batch is in flight at a time;
+* a future is set only if it is not done, so a cancelled caller is harmless;
+* an exception from the model fails every caller of that batch, and only them.
+
+:meth:`MicroBatcher.try_inline` is the fast path for a request that is alone:
+called from the worker thread that just preprocessed it, it runs the model at
+once in that thread when nothing is queued and no batch is running (the same
+lock keeps one batch in flight), which saves two thread hand-offs per request
+at low load. Under load the queue is rarely empty and requests batch as usual.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from service.errors import DeadlineExceeded, InferenceError, NotReady, Overloaded
+from service.metrics import Metrics
+from service.runtime import Outputs
+
+log = logging.getLogger("service.batcher")
+
+
+@dataclass
+class BatchResult:
+    """One caller's share of a batch: its row of every output, and where its time went."""
+
+    outputs: Outputs
+    batch_size: int
+    queue_s: float
+    inference_s: float
+
+
+@dataclass
+class _Item:
+    x: npt.NDArray[np.float32]
+    deadline: float
+    future: asyncio.Future[BatchResult]
+    enqueued: float = field(default_factory=time.monotonic)
+
+
+class MicroBatcher:
+    def __init__(
+        self,
+        predict: Callable[[npt.NDArray[np.float32]], Outputs],
+        *,
+        max_batch_size: int,
+        max_batch_delay_s: float,
+        max_queue: int,
+        metrics: Metrics | None = None,
+        upstream: Callable[[], int] | None = None,
+    ) -> None:
+        if max_batch_size < 1 or max_queue < 1 or max_batch_delay_s < 0:
+            raise ValueError("max_batch_size and max_queue must be >= 1 and max_batch_delay_s >= 0")
+        self._predict = predict
+        self.max_batch_size = max_batch_size
+        self.max_batch_delay_s = max_batch_delay_s
+        self.max_queue = max_queue
+        self._metrics = metrics
+        self._upstream = upstream
+        self._items: deque[_Item] = deque()
+        self._wakeup = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+        self._executor: ThreadPoolExecutor | None = None
+        self._closing = False
+        # Held while the model runs, by the batch task's thread or by try_inline's caller.
+        self._infer_lock = threading.Lock()
+        self._inline_running = False
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.batches_run = 0
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        if self._task is None:
+            self._loop = asyncio.get_running_loop()
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
+            self._task = self._loop.create_task(self._run(), name="micro-batcher")
+
+    async def close(self) -> None:
+        """Stop taking requests, fail what is still queued with :class:`NotReady`, stop the task."""
+        self._closing = True
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        while self._items:
+            self._fail(self._items.popleft(), NotReady("the server is shutting down"))
+        self._set_depth()
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+
+    @property
+    def depth(self) -> int:
+        return len(self._items)
+
+    # ------------------------------------------------------------------ callers
+
+    async def submit(self, x: npt.NDArray[np.float32], deadline: float) -> BatchResult:
+        """Queue one sample ``(C, S, S)`` until ``deadline`` (``time.monotonic()`` seconds) and await its row."""
+        if self._closing or self._task is None:
+            raise NotReady("the server is shutting down")
+        if time.monotonic() >= deadline:
+            raise DeadlineExceeded("the request deadline passed before inference")
+        if len(self._items) >= self.max_queue:
+            raise Overloaded(f"inference queue is full ({self.max_queue} waiting); retry later")
+        item = _Item(x=x, deadline=deadline, future=asyncio.get_running_loop().create_future())
+        self._items.append(item)
+        self._set_depth()
+        self._wakeup.set()
+        return await item.future
+
+    def try_inline(self, x: npt.NDArray[np.float32], deadline: float) -> BatchResult | None:
+        """From a worker thread: run ``x`` as a batch of one right now if the batcher is idle, else ``None``.
+
+        Raises :class:`InferenceError` if the model fails on it.
+        """
+        if self._closing or self._items or time.monotonic() >= deadline:
+            return None
+        if not self._infer_lock.acquire(blocking=False):
+            return None
+        try:
+            if self._items:  # queued meanwhile: they were first
+                return None
+            self._inline_running = True
+            t0 = time.monotonic()
+            try:
+                out = self._predict(x[None])
+            except Exception as exc:
+                log.exception("inference failed on a batch of 1")
+                raise InferenceError(f"inference failed: {type(exc).__name__}") from None
+            t1 = time.monotonic()
+            self.batches_run += 1
+        finally:
+            self._inline_running = False
+            self._infer_lock.release()
+            if self._loop is not None:
+                # Requests that queued meanwhile may now form a batch.
+                self._loop.call_soon_threadsafe(self._wakeup.set)
+        if self._metrics is not None:
+            self._metrics.batch_size.observe(1)
+        return BatchResult(outputs={k: v[0] for k, v in out.items()}, batch_size=1, queue_s=0.0, inference_s=t1 - t0)
+
+    def _locked_predict(self, x: npt.NDArray[np.float32]) -> Outputs:
+        with self._infer_lock:
+            return self._predict(x)
+
+    # ------------------------------------------------------------------ the task
+
+    def _set_depth(self) -> None:
+        if self._metrics is not None:
+            self._metrics.queue_depth.set(len(self._items))
+
+    def _fail(self, item: _Item, exc: BaseException) -> None:
+        if not item.future.done():
+            item.future.set_exception(exc)
+
+    def _take(self) -> list[_Item]:
+        """Pop up to ``max_batch_size`` live items, oldest first; expired ones get DeadlineExceeded."""
+        now = time.monotonic()
+        batch: list[_Item] = []
+        while self._items and len(batch) < self.max_batch_size:
+            item = self._items.popleft()
+            if item.future.done():  # the caller was cancelled
+                continue
+            if now >= item.deadline:
+                if self._metrics is not None:
+                    self._metrics.rejected.labels(DeadlineExceeded.reason).inc()
+                self._fail(item, DeadlineExceeded("the request deadline passed while it was queued"))
+                continue
+            batch.append(item)
+        self._set_depth()
+        return batch
+
+    async def _wait_for_batch(self) -> None:
+        """Return when a batch should be sent (see the module docstring)."""
+        while not self._items or self._inline_running:
+            # An inline run holds the model: let requests accumulate behind it instead of forming a batch now.
+            self._wakeup.clear()
+            await self._wakeup.wait()
+        until = self._items[0].enqueued + self.max_batch_delay_s
+        while len(self._items) < self.max_batch_size:
+            if self._upstream is not None and self._upstream() == 0:
+                return
+            remaining = until - time.monotonic()
+            if remaining <= 0:
+                return
+            self._wakeup.clear()
+            try:
+                await asyncio.wait_for(self._wakeup.wait(), remaining)
+            except TimeoutError:
+                return
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            await self._wait_for_batch()
+            batch = self._take()
+            if not batch:
+                continue
+            t0 = time.monotonic()
+            try:
+                x = np.stack([it.x for it in batch])
+                out = await loop.run_in_executor(self._executor, self._locked_predict, x)
+                bad = [k for k, v in out.items() if len(v) != len(batch)]
+                if bad:
+                    raise ValueError(f"outputs {bad} do not have the batch's {len(batch)} rows")
+            except asyncio.CancelledError:
+                for it in batch:
+                    self._fail(it, NotReady("the server is shutting down"))
+                raise
+            except Exception as exc:
+                log.exception("inference failed on a batch of %d", len(batch))
+                err = InferenceError(f"inference failed: {type(exc).__name__}")
+                for it in batch:
+                    self._fail(it, err)
+                continue
+            t1 = time.monotonic()
+            self.batches_run += 1
+            if self._metrics is not None:
+                self._metrics.batch_size.observe(len(batch))
+            for i, it in enumerate(batch):
+                if not it.future.done():
+                    it.future.set_result(
+                        BatchResult(
+                            outputs={k: v[i] for k, v in out.items()},
+                            batch_size=len(batch),
+                            queue_s=t0 - it.enqueued,
+                            inference_s=t1 - t0,
+                        )
+                    )

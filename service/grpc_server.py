@@ -1,0 +1,276 @@
+"""gRPC API (grpc.aio): ``grasp.v1.GraspDetector`` plus the standard health and reflection services.
+
+Status codes: bad input ``INVALID_ARGUMENT``, overload ``RESOURCE_EXHAUSTED``,
+deadline ``DEADLINE_EXCEEDED``, warming up or shutting down ``UNAVAILABLE``.
+A stream ends with the status of the first frame that fails.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+import uuid
+from collections.abc import AsyncIterator
+from typing import Any
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from service.errors import BadInput, ServiceError, TooLarge
+from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
+from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
+from service.pipeline import Camera, Detection, Detector, ImageIn, Options
+from service.settings import Settings
+
+log = logging.getLogger("service.access")
+
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["GraspDetector"].full_name
+_DTYPES: dict[int, type[np.generic]] = {
+    pb.DTYPE_UINT8: np.uint8,
+    pb.DTYPE_UINT16: np.uint16,
+    pb.DTYPE_FLOAT32: np.float32,
+}
+
+
+def image_from_proto(img: pb.Image, what: str, max_pixels: int) -> ImageIn:
+    """An ``Image`` message -> encoded bytes or a raw ``(H, W[, C])`` array (validated against its shape)."""
+    which = img.WhichOneof("data")
+    if which is None:
+        raise BadInput(f"{what}: missing image")
+    if which == "encoded":
+        return bytes(img.encoded)
+    raw = img.raw
+    dtype = _DTYPES.get(raw.dtype)
+    if dtype is None:
+        raise BadInput(f"{what}: raw dtype must be DTYPE_UINT8, DTYPE_UINT16 or DTYPE_FLOAT32")
+    h, w, c = raw.height, raw.width, raw.channels
+    if h * w > max_pixels:
+        raise TooLarge(f"{what}: {w}x{h} pixels is more than the limit of {max_pixels}")
+    if c < 1 or c > 4:
+        raise BadInput(f"{what}: raw channels must be 1 to 4, got {c}")
+    expected = h * w * c * np.dtype(dtype).itemsize
+    if len(raw.data) != expected:
+        raise BadInput(
+            f"{what}: raw data has {len(raw.data)} bytes but {h}x{w}x{c} {np.dtype(dtype).name} needs {expected}"
+        )
+    arr = np.frombuffer(raw.data, dtype=dtype)
+    return arr.reshape(h, w) if c == 1 else arr.reshape(h, w, c)
+
+
+def options_from_proto(req: pb.DetectRequest, default_top_k: int) -> Options:
+    cam = None
+    if req.HasField("camera"):
+        c = req.camera
+        cam = Camera(c.fx, c.fy, c.cx, c.cy)
+    depth_scale = req.depth_scale if req.HasField("depth_scale") else None
+    if depth_scale is not None and not depth_scale > 0:
+        raise BadInput("depth_scale must be a positive number")
+    return Options(top_k=req.top_k or default_top_k, depth_scale=depth_scale, camera=cam, frame_id=req.frame_id[:256])
+
+
+def detection_to_proto(
+    det: Detection, name: str, version: str, sequence: int = 0, skipped: int = 0
+) -> pb.DetectResponse:
+    corners = det.corners
+    grasps = []
+    for i, (x, y, theta, h, w) in enumerate(det.params.tolist()):
+        g = pb.Grasp(
+            x=x,
+            y=y,
+            theta=theta,
+            width=w,
+            height=h,
+            score=float(det.scores[i]),
+            corners=[pb.Point(x=cx, y=cy) for cx, cy in corners[i].tolist()],
+        )
+        if det.poses is not None and (p := det.poses[i]) is not None:
+            g.pose.CopyFrom(pb.Pose(x=p.x, y=p.y, z=p.z, yaw=p.yaw, width=p.width, frame_id=p.frame_id))
+        grasps.append(g)
+    return pb.DetectResponse(
+        model=pb.ModelInfo(name=name, version=version),
+        grasps=grasps,
+        categories=[pb.Category(label=label, score=score) for label, score in det.categories],
+        timing_ms=det.timing_ms,
+        sequence=sequence,
+        skipped_frames=skipped,
+    )
+
+
+def _request_id(context: grpc.aio.ServicerContext) -> str:
+    for key, value in context.invocation_metadata() or ():
+        if key == "x-request-id" and isinstance(value, str) and 0 < len(value) <= 128 and value.isprintable():
+            return value
+    return uuid.uuid4().hex
+
+
+class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
+    def __init__(self, detector: Detector, settings: Settings) -> None:
+        self.detector = detector
+        self.settings = settings
+        self.metrics = detector.metrics
+
+    async def _run(
+        self, req: pb.DetectRequest, context: grpc.aio.ServicerContext, skipped: int = 0
+    ) -> pb.DetectResponse:
+        s = self.settings
+        rgb = image_from_proto(req.rgb, "rgb", s.max_image_pixels)
+        depth = image_from_proto(req.depth, "depth", s.max_image_pixels)
+        opts = options_from_proto(req, s.default_top_k)
+        det = await self.detector.detect(rgb, depth, opts, self.detector.deadline(context.time_remaining()))
+        card = self.detector.card
+        return detection_to_proto(det, card.name, card.version, req.sequence, skipped)
+
+    def _observe(self, method: str, code: grpc.StatusCode, t0: float, rid: str, **extra: Any) -> None:
+        dt = time.perf_counter() - t0
+        self.metrics.request_duration.labels("grpc", method, code.name).observe(dt)
+        line = {"event": "request", "request_id": rid, "protocol": "grpc", "method": method, "status": code.name}
+        log.info(json.dumps({**line, "duration_ms": round(dt * 1000, 3), **extra}))
+
+    def _reject(self, exc: ServiceError) -> None:
+        if exc.reason:
+            self.metrics.rejected.labels(exc.reason).inc()
+
+    async def Detect(self, request: pb.DetectRequest, context: grpc.aio.ServicerContext) -> pb.DetectResponse:
+        t0 = time.perf_counter()
+        rid = _request_id(context)
+        code = grpc.StatusCode.OK
+        try:
+            context.set_trailing_metadata((("x-request-id", rid),))
+            return await self._run(request, context)
+        except ServiceError as exc:
+            code = exc.grpc_code
+            self._reject(exc)
+            await context.abort(exc.grpc_code, exc.message)
+            raise AssertionError("unreachable: abort raises") from None
+        except asyncio.CancelledError:
+            code = grpc.StatusCode.CANCELLED
+            raise
+        finally:
+            self._observe("Detect", code, t0, rid)
+
+    async def StreamDetect(
+        self, request_iterator: AsyncIterator[pb.DetectRequest], context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[pb.DetectResponse]:
+        t_stream = time.perf_counter()
+        rid = _request_id(context)
+        code = grpc.StatusCode.OK
+        frames = skipped_total = 0
+        it = request_iterator.__aiter__()
+        try:
+            first = await it.__anext__()
+        except StopAsyncIteration:
+            self._observe("StreamDetect", code, t_stream, rid, frames=0, skipped_frames=0)
+            return
+        loop = asyncio.get_running_loop()
+        # Ordered mode: up to stream_window frames are detected at once (they share batches);
+        # the writer awaits their tasks in arrival order.
+        window = asyncio.Semaphore(self.settings.stream_window)
+        tasks: asyncio.Queue[asyncio.Task[pb.DetectResponse] | None] = asyncio.Queue()
+        # Freshest mode: one slot, overwritten by each new frame; overwritten frames are skipped.
+        fresh: dict[str, Any] = {"frame": first, "skipped": 0, "ended": False}
+        arrived = asyncio.Event()
+        freshest = first.freshest_only
+
+        async def read_ordered() -> None:
+            try:
+                await window.acquire()
+                tasks.put_nowait(loop.create_task(self._frame(first, context)))
+                async for req in it:
+                    await window.acquire()
+                    tasks.put_nowait(loop.create_task(self._frame(req, context)))
+            finally:
+                tasks.put_nowait(None)
+
+        async def read_freshest() -> None:
+            try:
+                async for req in it:
+                    if fresh["frame"] is not None:
+                        fresh["skipped"] += 1
+                        self.metrics.skipped_frames.inc()
+                    fresh["frame"] = req
+                    arrived.set()
+            finally:
+                fresh["ended"] = True
+                arrived.set()
+
+        read_task = loop.create_task(read_freshest() if freshest else read_ordered())
+        try:
+            while True:
+                if freshest:
+                    while fresh["frame"] is None and not fresh["ended"]:
+                        arrived.clear()
+                        await arrived.wait()
+                    req = fresh["frame"]
+                    if req is None:
+                        break
+                    fresh["frame"] = None
+                    skipped, fresh["skipped"] = fresh["skipped"], 0
+                    skipped_total += skipped
+                    resp = await self._frame(req, context, skipped)
+                else:
+                    task = await tasks.get()
+                    if task is None:
+                        break
+                    try:
+                        resp = await task
+                    finally:
+                        window.release()
+                frames += 1
+                yield resp
+            await read_task
+        except ServiceError as exc:
+            code = exc.grpc_code
+            self._reject(exc)
+            await context.abort(exc.grpc_code, exc.message)
+        except asyncio.CancelledError:
+            code = grpc.StatusCode.CANCELLED
+            raise
+        finally:
+            read_task.cancel()
+            while not tasks.empty():
+                if (t := tasks.get_nowait()) is None:
+                    continue
+                if t.done() and not t.cancelled():
+                    t.exception()  # retrieved: no "exception was never retrieved" noise for frames left unanswered
+                t.cancel()
+            self._observe("StreamDetect", code, t_stream, rid, frames=frames, skipped_frames=skipped_total)
+
+    async def _frame(
+        self, req: pb.DetectRequest, context: grpc.aio.ServicerContext, skipped: int = 0
+    ) -> pb.DetectResponse:
+        t0 = time.perf_counter()
+        code = grpc.StatusCode.OK
+        try:
+            return await self._run(req, context, skipped)
+        except ServiceError as exc:
+            code = exc.grpc_code
+            raise
+        finally:
+            self.metrics.request_duration.labels("grpc", "StreamDetect.frame", code.name).observe(
+                time.perf_counter() - t0
+            )
+
+
+def create_grpc_server(settings: Settings, detector: Detector) -> tuple[grpc.aio.Server, health.aio.HealthServicer]:
+    """A grpc.aio server with GraspDetector, health and reflection; not yet bound or started."""
+    opts = [
+        ("grpc.max_receive_message_length", settings.grpc_max_message_bytes),
+        ("grpc.max_send_message_length", settings.grpc_max_message_bytes),
+        ("grpc.so_reuseport", 0),
+    ]
+    server = grpc.aio.server(options=opts)
+    pb_grpc.add_GraspDetectorServicer_to_server(GraspDetectorServicer(detector, settings), server)
+    health_servicer = health.aio.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
+    return server, health_servicer
+
+
+async def set_serving(health_servicer: health.aio.HealthServicer, serving: bool) -> None:
+    status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
+    for name in ("", SERVICE_NAME):
+        await health_servicer.set(name, status)

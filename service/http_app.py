@@ -1,0 +1,380 @@
+"""HTTP API (FastAPI): ``POST /v1/grasp`` (multipart or JSON), health, readiness, metrics, model card.
+
+``create_app(settings, detector)`` builds the app; the server wiring
+(:mod:`service.server`) owns the detector's lifecycle. Every error body is
+``{"error": {"code", "message"}}`` (FastAPI's own validation errors too).
+"""
+
+from __future__ import annotations
+
+import binascii
+import json
+import logging
+import time
+import uuid
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from starlette.datastructures import UploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.demo import install_demo
+from service.errors import BadInput, BadRequest, ServiceError, TooLarge, UnsupportedMediaType
+from service.metrics import CONTENT_TYPE, Metrics
+from service.pipeline import Camera, Detector, Options, detection_json
+from service.settings import Settings
+
+log = logging.getLogger("service.access")
+
+FORM_FIELDS = {"rgb", "depth", "top_k", "depth_scale", "camera", "frame_id"}
+
+
+# --------------------------------------------------------------------------- schemas (also the OpenAPI docs)
+
+
+class CameraModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+
+
+class GraspRequestJSON(BaseModel):
+    """JSON form of ``POST /v1/grasp``: images base64-encoded."""
+
+    model_config = ConfigDict(extra="forbid")
+    rgb: str = Field(description="base64 PNG/JPEG, 8-bit RGB")
+    depth: str = Field(description="base64 16-bit PNG (mm), float32 TIFF (m) or .npy")
+    top_k: int = Field(default=5, description="how many grasps to return")
+    depth_scale: float | None = Field(default=None, gt=0, description="metres per stored depth unit")
+    camera: CameraModel | None = Field(default=None, description="pinhole intrinsics; adds each grasp's 3-D pose")
+    frame_id: str = Field(default="", max_length=256, description="echoed in each pose")
+
+
+class PoseOut(BaseModel):
+    x: float
+    y: float
+    z: float
+    yaw: float
+    width: float = Field(description="opening width in metres")
+    frame_id: str
+
+
+class GraspOut(BaseModel):
+    x: float
+    y: float
+    theta: float
+    width: float
+    height: float
+    score: float
+    corners: list[list[float]]
+    pose: PoseOut | None = None
+
+
+class CategoryOut(BaseModel):
+    label: str
+    score: float
+
+
+class ModelRef(BaseModel):
+    name: str
+    version: str
+
+
+class GraspResponse(BaseModel):
+    model: ModelRef
+    grasps: list[GraspOut]
+    categories: list[CategoryOut]
+    timing_ms: dict[str, float]
+
+
+class ErrorDetail(BaseModel):
+    code: str
+    message: str
+
+
+class ErrorBody(BaseModel):
+    error: ErrorDetail
+
+
+def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+
+
+# --------------------------------------------------------------------------- ASGI middleware
+
+
+class AccessMiddleware:
+    """Request id, body-size limit, request-duration metric and one structured log line per request.
+
+    Pure ASGI (not ``BaseHTTPMiddleware``) so that streaming bodies are counted
+    as they arrive and a body over ``max_body_bytes`` is refused with 413
+    before it is all read.
+    """
+
+    def __init__(self, app: ASGIApp, metrics: Metrics, max_body_bytes: int) -> None:
+        self.app = app
+        self.metrics = metrics
+        self.max_body_bytes = max_body_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        headers = dict(scope["headers"])
+        rid = headers.get(b"x-request-id", b"").decode("latin-1")
+        if not rid or len(rid) > 128 or not rid.isprintable():
+            rid = uuid.uuid4().hex
+        scope.setdefault("state", {})["request_id"] = rid
+        status = 500
+        limit = self.max_body_bytes
+
+        async def send_wrapper(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                message.setdefault("headers", [])
+                message["headers"] = [*message["headers"], (b"x-request-id", rid.encode("latin-1"))]
+            await send(message)
+
+        received = 0
+
+        async def receive_wrapper() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > limit:
+                    raise TooLarge(f"request body is over the limit of {limit} bytes")
+            return message
+
+        try:
+            declared = headers.get(b"content-length")
+            if declared is not None and declared.isdigit() and int(declared) > limit:
+                self.metrics.rejected.labels(TooLarge.reason).inc()
+                resp = error_response(413, TooLarge.code, f"request body is over the limit of {limit} bytes")
+                await resp(scope, receive, send_wrapper)
+            else:
+                await self.app(scope, receive_wrapper, send_wrapper)
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", None) or "unmatched"
+            method = f"{scope['method']} {path}"
+            dt = time.perf_counter() - t0
+            self.metrics.request_duration.labels("http", method, str(status)).observe(dt)
+            log.info(
+                json.dumps(
+                    {
+                        "event": "request",
+                        "request_id": rid,
+                        "protocol": "http",
+                        "method": method,
+                        "status": status,
+                        "duration_ms": round(dt * 1000, 3),
+                        "client": (scope.get("client") or ("", 0))[0],
+                    }
+                )
+            )
+
+
+# --------------------------------------------------------------------------- request parsing
+
+
+def _b64(value: str, what: str) -> bytes:
+    try:
+        return binascii.a2b_base64(value, strict_mode=True)
+    except (binascii.Error, ValueError):
+        raise BadRequest(f"{what}: not valid base64") from None
+
+
+def _validation_message(exc: ValidationError | RequestValidationError) -> str:
+    parts = []
+    for e in exc.errors()[:5]:
+        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body") or "body"
+        parts.append(f"{loc}: {e.get('msg', 'invalid')}")
+    return "; ".join(parts)
+
+
+async def _parse_json(request: Request) -> tuple[bytes, bytes, Options]:
+    body = await request.body()
+    try:
+        req = GraspRequestJSON.model_validate_json(body)
+    except ValidationError as exc:
+        if any(e.get("type") == "json_invalid" for e in exc.errors()):
+            raise BadRequest("request body is not valid JSON") from None
+        raise BadInput(_validation_message(exc)) from None
+    cam = Camera(**req.camera.model_dump()) if req.camera else None
+    opts = Options(top_k=req.top_k, depth_scale=req.depth_scale, camera=cam, frame_id=req.frame_id)
+    return _b64(req.rgb, "rgb"), _b64(req.depth, "depth"), opts
+
+
+def form_number(value: Any, name: str, kind: type) -> Any:
+    if not isinstance(value, str):
+        raise BadInput(f"{name} must be a plain form field")
+    try:
+        return kind(value)
+    except ValueError:
+        raise BadInput(f"{name} must be a {kind.__name__}, got {value[:40]!r}") from None
+
+
+async def _parse_form(request: Request) -> tuple[bytes, bytes, Options]:
+    form = await request.form(max_files=2, max_fields=len(FORM_FIELDS), max_part_size=64 * 1024)
+    try:
+        unknown = set(form.keys()) - FORM_FIELDS
+        if unknown:
+            raise BadInput(
+                f"unknown form fields: {', '.join(sorted(unknown))} (allowed: {', '.join(sorted(FORM_FIELDS))})"
+            )
+        files: dict[str, bytes] = {}
+        for name in ("rgb", "depth"):
+            f = form.get(name)
+            if f is None:
+                raise BadInput(f"{name}: missing file")
+            if not isinstance(f, UploadFile):
+                raise BadInput(f"{name} must be sent as a file part (with a filename)")
+            files[name] = await f.read()
+        top_k = form_number(form.get("top_k", "5"), "top_k", int)
+        ds = form.get("depth_scale")
+        depth_scale = None if ds is None else form_number(ds, "depth_scale", float)
+        if depth_scale is not None and not depth_scale > 0:
+            raise BadInput("depth_scale must be a positive number")
+        cam = None
+        if (raw_cam := form.get("camera")) is not None:
+            if not isinstance(raw_cam, str):
+                raise BadInput("camera must be a JSON form field {fx, fy, cx, cy}")
+            try:
+                cm = CameraModel.model_validate_json(raw_cam)
+            except ValidationError as exc:
+                raise BadInput("camera: " + _validation_message(exc)) from None
+            cam = Camera(**cm.model_dump())
+        frame_id = form.get("frame_id", "")
+        if not isinstance(frame_id, str) or len(frame_id) > 256:
+            raise BadInput("frame_id must be a string of at most 256 characters")
+        return files["rgb"], files["depth"], Options(top_k, depth_scale, cam, frame_id)
+    finally:
+        await form.close()
+
+
+async def parse_grasp_request(request: Request) -> tuple[bytes, bytes, Options]:
+    """The body of ``POST /v1/grasp`` (and of every endpoint that takes the same request): multipart or JSON."""
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype == "multipart/form-data":
+        return await _parse_form(request)
+    if ctype == "application/json":
+        return await _parse_json(request)
+    raise UnsupportedMediaType(
+        f"content type {ctype or '(none)'!r} is not supported; send multipart/form-data or application/json"
+    )
+
+
+# --------------------------------------------------------------------------- the app
+
+
+def create_app(settings: Settings, detector: Detector) -> FastAPI:
+    """The HTTP app over a started-elsewhere :class:`Detector` (see :mod:`service.server`)."""
+    metrics = detector.metrics
+    card = detector.card
+    app = FastAPI(
+        title="grasp-detect",
+        version=card.version,
+        description="Real-time grasp detection (Redmon & Angelova, ICRA 2015) for parallel-plate grippers.",
+    )
+    app.state.settings = settings
+    app.state.detector = detector
+
+    retry_after = {"Retry-After": str(settings.retry_after_s)}
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
+        if exc.reason:
+            metrics.rejected.labels(exc.reason).inc()
+        headers = retry_after if exc.http_status == 503 else None
+        if exc.http_status >= 500 and exc.http_status not in (503, 504):
+            log.error("request %s failed: %s", request.scope.get("state", {}).get("request_id"), exc.message)
+        return error_response(exc.http_status, exc.code, exc.message, headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        metrics.rejected.labels("bad_input").inc()
+        return error_response(422, "bad_input", _validation_message(exc))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = {404: "not_found", 405: "method_not_allowed", 400: "bad_request"}.get(exc.status_code, "http_error")
+        return error_response(exc.status_code, code, str(exc.detail), getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error")
+        return error_response(500, "internal", "internal server error")
+
+    json_schema = GraspRequestJSON.model_json_schema(ref_template="#/components/schemas/{model}")
+    json_defs = json_schema.pop("$defs", {})
+    form_schema = {
+        "type": "object",
+        "required": ["rgb", "depth"],
+        "properties": {
+            "rgb": {"type": "string", "format": "binary", "description": "PNG/JPEG, 8-bit RGB"},
+            "depth": {"type": "string", "format": "binary", "description": "16-bit PNG (mm), float32 TIFF (m), .npy"},
+            "top_k": {"type": "integer", "default": 5},
+            "depth_scale": {"type": "number"},
+            "camera": {"type": "string", "description": 'JSON {"fx", "fy", "cx", "cy"}'},
+            "frame_id": {"type": "string"},
+        },
+    }
+
+    @app.post(
+        "/v1/grasp",
+        summary="Detect grasps in one RGB-D image",
+        response_model=GraspResponse,
+        responses={c: {"model": ErrorBody} for c in (400, 413, 415, 422, 503, 504)},
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {
+                    "multipart/form-data": {"schema": form_schema},
+                    "application/json": {"schema": json_schema},
+                },
+            }
+        },
+    )
+    async def grasp(request: Request) -> Response:
+        rgb, depth, opts = await parse_grasp_request(request)
+        det = await detector.detect(rgb, depth, opts, detector.deadline())
+        return JSONResponse(detection_json(det, card))
+
+    @app.get("/healthz", summary="Liveness")
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get("/readyz", summary="Readiness: model loaded and warmed up, not shutting down")
+    async def readyz() -> JSONResponse:
+        ok = detector.ready
+        return JSONResponse({"ready": ok}, status_code=200 if ok else 503)
+
+    @app.get("/metrics", summary="Prometheus metrics")
+    async def metrics_endpoint() -> Response:
+        return Response(metrics.render(), media_type=CONTENT_TYPE)
+
+    @app.get("/v1/models", summary="The loaded model's card")
+    async def models() -> dict[str, Any]:
+        return card.model_dump(mode="json")
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            schema.setdefault("components", {}).setdefault("schemas", {}).update(json_defs)
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    install_demo(app)
+    app.add_middleware(AccessMiddleware, metrics=metrics, max_body_bytes=settings.max_body_bytes)
+    return app

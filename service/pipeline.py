@@ -1,0 +1,368 @@
+"""The inference pipeline, in one place for HTTP, gRPC and in-process callers (``grasp-eval``):
+
+    decode -> preprocess -> batch -> decode grasps -> map to the sent image's pixels (-> 3-D pose)
+
+Pure steps (no event loop, no server):
+
+* :func:`decode_images` bytes or raw arrays -> ``(H, W, 3)`` uint8 RGB and ``(H, W)`` float32 metres;
+* :func:`prepare` -> network input ``(C, S, S)`` float32 and the :class:`CropBox`;
+* :func:`rank` one sample's outputs -> grasps ``(K, 5)`` ``[x, y, theta, h, w]`` in image pixels,
+  scores ``(K,)`` highest first, and ``[(label, probability)]``;
+* :func:`grasp_poses` image grasps + depth + intrinsics -> camera-frame poses.
+
+:class:`Detector` runs them for the servers: decoding and preprocessing on a
+thread pool (both cores work), inference through the :class:`MicroBatcher`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from service.batcher import BatchResult, MicroBatcher
+from service.card import ModelCard
+from service.decode import decode_categories, decode_grasps
+from service.errors import BadInput, NotReady, TooLarge
+from service.geometry import FloatArray, fold_angle, params_to_corners
+from service.metrics import Metrics
+from service.preprocess import (
+    F32,
+    U8,
+    CropBox,
+    ImageDecodeError,
+    ImageTooLargeError,
+    as_depth,
+    as_rgb,
+    decode_depth,
+    decode_rgb,
+    preprocess,
+)
+from service.runtime import Outputs, Runtime
+from service.settings import Settings
+
+log = logging.getLogger("service.pipeline")
+
+#: An image as sent: encoded bytes (PNG/JPEG/TIFF/.npy) or raw pixels ``(H, W[, C])``.
+ImageIn = bytes | npt.NDArray[Any]
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics in the sent image's pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def __post_init__(self) -> None:
+        vals = (self.fx, self.fy, self.cx, self.cy)
+        if not all(math.isfinite(v) for v in vals) or self.fx <= 0 or self.fy <= 0:
+            raise BadInput("camera: fx and fy must be positive and all of fx, fy, cx, cy finite")
+
+
+@dataclass(frozen=True)
+class Options:
+    top_k: int = 5
+    depth_scale: float | None = None
+    camera: Camera | None = None
+    frame_id: str = ""
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Camera frame (x right, y down, z forward), metres; ``yaw`` of the closing direction about z, radians."""
+
+    x: float
+    y: float
+    z: float
+    yaw: float
+    width: float
+    frame_id: str = ""
+
+
+@dataclass
+class Detection:
+    """One image's answer. ``params`` ``(K, 5)`` image pixels, ``scores`` ``(K,)``, best first."""
+
+    params: FloatArray
+    scores: FloatArray
+    categories: list[tuple[str, float]]
+    poses: list[Pose | None] | None
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def corners(self) -> FloatArray:
+        return params_to_corners(self.params)
+
+
+# --------------------------------------------------------------------------- pure steps
+
+
+def decode_images(
+    rgb: ImageIn, depth: ImageIn, depth_scale: float | None = None, max_pixels: int = 4096 * 4096
+) -> tuple[U8, F32]:
+    """Decode and validate an RGB-D pair. Raises :class:`BadInput` (or :class:`TooLarge`) with a client-safe message."""
+    try:
+        rgb_a = decode_rgb(rgb, max_pixels) if isinstance(rgb, bytes) else as_rgb(rgb, max_pixels)
+        if isinstance(depth, bytes):
+            depth_a = decode_depth(depth, depth_scale, max_pixels)
+        else:
+            depth_a = as_depth(depth, depth_scale, max_pixels)
+    except ImageTooLargeError as exc:
+        raise TooLarge(str(exc)) from None
+    except ImageDecodeError as exc:
+        raise BadInput(str(exc)) from None
+    except cv2.error:  # a codec that throws instead of returning None on corrupt data
+        raise BadInput("rgb or depth: corrupt image data") from None
+    if rgb_a.shape[:2] != depth_a.shape[:2]:
+        raise BadInput(f"rgb is {rgb_a.shape[1]}x{rgb_a.shape[0]} but depth is {depth_a.shape[1]}x{depth_a.shape[0]}")
+    if not depth_a.any():
+        raise BadInput("depth has no valid pixel (all zero, negative or NaN)")
+    return rgb_a, depth_a
+
+
+def prepare(rgb: U8, depth: F32, card: ModelCard) -> tuple[F32, CropBox]:
+    """Decoded RGB-D -> ``(C, S, S)`` float32 network input and its crop (the card's preprocessing)."""
+    return preprocess(rgb, depth, card.spec())
+
+
+def rank(
+    outputs: Outputs, box: CropBox, card: ModelCard, top_k: int | None = None
+) -> tuple[FloatArray, FloatArray, list[tuple[str, float]]]:
+    """One sample's outputs (rows of :meth:`Runtime.predict`) -> image-pixel grasps, scores, categories.
+
+    Grasps ``(K, 5)`` ``[x, y, theta, h, w]`` in the pixels of the image the
+    crop ``box`` was taken from, scores ``(K,)`` highest first; categories
+    ``[(label, probability)]`` highest first (empty when the model has none).
+    """
+    net_params, scores = decode_grasps(card.head, outputs["grasp"], card.spec().input_size, top_k)
+    cats = decode_categories(outputs["class_logits"], card.categories) if "class_logits" in outputs else []
+    return box.to_image(net_params), scores, cats
+
+
+def _depth_at(depth: F32, x: float, y: float, radius: int) -> float | None:
+    """Median of the valid depth in a ``(2r+1)^2`` window at ``(x, y)``, or ``None`` when there is none."""
+    h, w = depth.shape
+    cx, cy = round(x), round(y)
+    x0, x1 = max(0, cx - radius), min(w, cx + radius + 1)
+    y0, y1 = max(0, cy - radius), min(h, cy + radius + 1)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    win = depth[y0:y1, x0:x1]
+    vals = win[win > 0]
+    return float(np.median(vals)) if vals.size else None
+
+
+def grasp_poses(params: FloatArray, depth: F32, camera: Camera, frame_id: str = "") -> list[Pose | None]:
+    """Image grasps ``(K, 5)`` -> camera-frame poses from the depth (metres) at each centre.
+
+    Position: the pinhole back-projection of the centre at the median valid
+    depth within a few pixels of it. Yaw and metric width assume the grasped
+    surface faces the camera: a pixel step ``(du, dv)`` at depth ``z`` spans
+    ``(du z / fx, dv z / fy)``. ``None`` where no valid depth is near the centre.
+    """
+    out: list[Pose | None] = []
+    for x, y, theta, h, w in np.asarray(params, dtype=np.float64).reshape(-1, 5):
+        z = _depth_at(depth, x, y, radius=max(2, round(min(h, w) / 4)))
+        if z is None:
+            out.append(None)
+            continue
+        dx, dy = math.cos(theta) / camera.fx, math.sin(theta) / camera.fy
+        out.append(
+            Pose(
+                x=(x - camera.cx) * z / camera.fx,
+                y=(y - camera.cy) * z / camera.fy,
+                z=z,
+                yaw=float(fold_angle(math.atan2(dy, dx))),
+                width=float(w * z * math.hypot(dx, dy)),
+                frame_id=frame_id,
+            )
+        )
+    return out
+
+
+def detection_json(det: Detection, card: ModelCard) -> dict[str, Any]:
+    """The HTTP 200 body of DESIGN.md."""
+    corners = det.corners
+    grasps = []
+    for i, (x, y, theta, h, w) in enumerate(det.params.tolist()):
+        g: dict[str, Any] = {
+            "x": x,
+            "y": y,
+            "theta": theta,
+            "width": w,
+            "height": h,
+            "score": float(det.scores[i]),
+            "corners": corners[i].tolist(),
+        }
+        if det.poses is not None:
+            p = det.poses[i]
+            g["pose"] = None if p is None else {**p.__dict__}
+        grasps.append(g)
+    return {
+        "model": {"name": card.name, "version": card.version},
+        "grasps": grasps,
+        "categories": [{"label": label, "score": score} for label, score in det.categories],
+        "timing_ms": det.timing_ms,
+    }
+
+
+# --------------------------------------------------------------------------- the served pipeline
+
+
+@dataclass
+class _Prepared:
+    tensor: F32
+    box: CropBox
+    depth: F32
+    decode_s: float
+    preprocess_s: float
+    result: BatchResult | None = None  # set when the model already ran inline (see MicroBatcher.try_inline)
+
+
+class Detector:
+    """Decode + preprocess on a thread pool, inference through a :class:`MicroBatcher`, postprocess.
+
+    ``start()`` must run inside the serving event loop; warm-up runs in the
+    background and :attr:`ready` turns true after it.
+    """
+
+    def __init__(self, runtime: Runtime, settings: Settings, metrics: Metrics | None = None) -> None:
+        self.runtime = runtime
+        self.card = runtime.card
+        self.settings = settings
+        self.metrics = metrics or Metrics()
+        self._pool = ThreadPoolExecutor(
+            max_workers=settings.cpu_threads(settings.preprocess_workers), thread_name_prefix="preprocess"
+        )
+        self._upstream = 0
+        self.batcher = MicroBatcher(
+            runtime.predict,
+            max_batch_size=settings.max_batch_size,
+            max_batch_delay_s=settings.max_batch_delay_ms / 1000.0,
+            max_queue=settings.max_queue,
+            metrics=self.metrics,
+            upstream=lambda: self._upstream,
+        )
+        self._ready = asyncio.Event()
+        self._draining = False
+        self._warmup: asyncio.Task[None] | None = None
+        self.metrics.model_info.info(
+            {
+                "name": self.card.name,
+                "version": self.card.version,
+                "head": self.card.head,
+                "precision": self.card.onnx.precision,
+                "backbone": self.card.backbone,
+            }
+        )
+
+    @property
+    def ready(self) -> bool:
+        return self._ready.is_set() and not self._draining
+
+    async def start(self) -> None:
+        self.batcher.start()
+        self._warmup = asyncio.get_running_loop().create_task(self._warm())
+
+    async def wait_ready(self) -> None:
+        await self._ready.wait()
+
+    async def _warm(self) -> None:
+        sizes = tuple(sorted({1, self.settings.max_batch_size}))
+        s = self.runtime.spec
+        loop = asyncio.get_running_loop()
+        for n in sizes:
+            x = np.zeros((n, s.channels, s.input_size, s.input_size), np.float32)
+            await loop.run_in_executor(self._pool, self.runtime.predict, x)
+        log.info("model %s %s warmed up at batch sizes %s", self.card.name, self.card.version, sizes)
+        self._ready.set()
+
+    def drain(self) -> None:
+        """Stop admitting new requests (``/readyz`` turns false); admitted ones still finish."""
+        self._draining = True
+
+    async def close(self) -> None:
+        self._draining = True
+        if self._warmup is not None and not self._warmup.done():
+            self._warmup.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._warmup
+        await self.batcher.close()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def deadline(self, client_remaining_s: float | None = None) -> float:
+        """Absolute deadline (``time.monotonic()``) for a request arriving now."""
+        budget = self.settings.request_timeout_ms / 1000.0
+        if client_remaining_s is not None:
+            budget = min(budget, client_remaining_s)
+        return time.monotonic() + budget
+
+    def check_top_k(self, top_k: int) -> int:
+        if not 1 <= top_k <= self.settings.max_top_k:
+            raise BadInput(f"top_k must be between 1 and {self.settings.max_top_k}, got {top_k}")
+        return top_k
+
+    def _prepare(self, rgb: ImageIn, depth: ImageIn, opts: Options, deadline: float) -> _Prepared:
+        # Runs on a pool thread.
+        t0 = time.perf_counter()
+        rgb_a, depth_a = decode_images(rgb, depth, opts.depth_scale, self.settings.max_image_pixels)
+        t1 = time.perf_counter()
+        tensor, box = preprocess(rgb_a, depth_a, self.runtime.spec)
+        t2 = time.perf_counter()
+        prep = _Prepared(tensor, box, depth_a, t1 - t0, t2 - t1)
+        # Alone in the pipeline (no other request decoding, none queued): nothing to batch with, so
+        # run the model here rather than hand over to the batcher's thread and back.
+        if self._upstream <= 1:
+            prep.result = self.batcher.try_inline(tensor, deadline)
+        return prep
+
+    async def detect(self, rgb: ImageIn, depth: ImageIn, opts: Options, deadline: float) -> Detection:
+        """The whole pipeline for one request; raises :class:`service.errors.ServiceError` subclasses."""
+        if self._draining:
+            raise NotReady("the server is shutting down")
+        if not self._ready.is_set():
+            raise NotReady("the model is still warming up")
+        self.check_top_k(opts.top_k)
+        self.metrics.inflight.inc()
+        try:
+            return await self._detect(rgb, depth, opts, deadline)
+        finally:
+            self.metrics.inflight.dec()
+
+    async def _detect(self, rgb: ImageIn, depth: ImageIn, opts: Options, deadline: float) -> Detection:
+        t_start = time.perf_counter()
+        self._upstream += 1
+        try:
+            prep = await asyncio.get_running_loop().run_in_executor(
+                self._pool, self._prepare, rgb, depth, opts, deadline
+            )
+        finally:
+            self._upstream -= 1
+        res = prep.result or await self.batcher.submit(prep.tensor, deadline)
+        t_post = time.perf_counter()
+        params, scores, cats = rank(res.outputs, prep.box, self.card, opts.top_k)
+        poses = grasp_poses(params, prep.depth, opts.camera, opts.frame_id) if opts.camera else None
+        t_end = time.perf_counter()
+        timing_s = {
+            "decode": prep.decode_s,
+            "preprocess": prep.preprocess_s,
+            "queue_wait": res.queue_s,
+            "inference": res.inference_s,
+            "postprocess": t_end - t_post,
+        }
+        self.metrics.observe_stages(timing_s)
+        timing_ms = {k: round(v * 1000.0, 3) for k, v in timing_s.items()}
+        timing_ms["total"] = round((t_end - t_start) * 1000.0, 3)
+        return Detection(params=params, scores=scores, categories=cats, poses=poses, timing_ms=timing_ms)

@@ -1,0 +1,106 @@
+"""The inference runtime: one onnxruntime session per loaded model, configured from its model card.
+
+``OnnxRuntime(model_path, settings).predict(batch)`` takes the network input
+``(N, C, S, S)`` float32 (see :func:`service.preprocess.preprocess`) and returns
+the head outputs keyed by role, not by ONNX name:
+
+* ``"grasp"``: ``(N, 6)`` (``direct``) or ``(N, 7, S, S)`` (``multigrasp``);
+* ``"class_logits"``: ``(N, C)``, only when the card lists categories.
+
+Input/output names, head, grid, categories and preprocessing all come from the
+card (:mod:`service.card`). Anything with ``card``, ``spec`` and ``predict``
+satisfies :class:`Runtime` (tests wrap the real one in plain fakes).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+import onnxruntime as ort
+
+from service.card import CardError, ModelCard, card_path_for, load_card
+from service.preprocess import PreprocessSpec
+from service.settings import Settings
+
+log = logging.getLogger("service.runtime")
+
+Outputs = dict[str, npt.NDArray[np.float32]]
+
+
+class ModelLoadError(RuntimeError):
+    """The model or its card is missing, unreadable or does not match. The message names the file."""
+
+
+class Runtime(Protocol):
+    card: ModelCard
+    spec: PreprocessSpec
+
+    def predict(self, batch: npt.NDArray[np.float32]) -> Outputs: ...
+
+
+class OnnxRuntime:
+    """One ``onnxruntime.InferenceSession`` for ``model_path`` (``MODEL.onnx`` with ``MODEL.json`` beside it)."""
+
+    def __init__(self, model_path: str | Path, settings: Settings | None = None) -> None:
+        settings = settings or Settings()
+        path = Path(model_path)
+        if path.suffix == ".json":
+            path = path.with_suffix(".onnx")
+        if not path.is_file():
+            raise ModelLoadError(f"model file not found: {path}")
+        try:
+            self.card: ModelCard = load_card(card_path_for(path))
+        except CardError as exc:
+            raise ModelLoadError(str(exc)) from None
+        self.path = path
+        self.spec: PreprocessSpec = self.card.spec()
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = settings.cpu_threads(settings.intra_op_threads)
+        # One batch runs at a time (the batcher's rule), so inter-op threads would only contend.
+        opts.inter_op_num_threads = 1
+        # Spinning threads burn the cores that decoding and preprocessing need between batches.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if settings.intra_op_spinning else "0")
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own Fail/InvalidProtobuf/... types
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ModelLoadError(f"model file {path} could not be loaded by onnxruntime: {first}") from None
+        self._check_io()
+        self._outputs = {"grasp": self.card.onnx.grasp_output}
+        if self.card.onnx.class_output:
+            self._outputs["class_logits"] = self.card.onnx.class_output
+        self._names = list(self._outputs.values())
+
+    def _check_io(self) -> None:
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        outputs = {o.name for o in self.session.get_outputs()}
+        c = self.card.onnx
+        if c.input not in inputs:
+            raise ModelLoadError(f"{self.path}: card input {c.input!r} is not a model input ({sorted(inputs)})")
+        for name in (c.grasp_output, c.class_output):
+            if name and name not in outputs:
+                raise ModelLoadError(f"{self.path}: card output {name!r} is not a model output ({sorted(outputs)})")
+        shape = inputs[c.input].shape
+        want = [self.spec.channels, self.spec.input_size, self.spec.input_size]
+        if len(shape) != 4 or [d if isinstance(d, int) else None for d in shape[1:]] not in (want, [None] * 3):
+            raise ModelLoadError(f"{self.path}: model input shape {shape} does not match the card's (N, {want})")
+
+    def predict(self, batch: npt.NDArray[np.float32]) -> Outputs:
+        """``(N, C, S, S)`` float32 -> outputs by role (see module docstring)."""
+        res = self.session.run(self._names, {self.card.onnx.input: batch})
+        return {role: np.asarray(arr) for role, arr in zip(self._outputs, res, strict=True)}
+
+    def warmup(self, batch_sizes: tuple[int, ...] = (1,)) -> None:
+        """Run zeros through the model at each batch size (allocates arenas, picks kernels)."""
+        s = self.spec
+        for n in batch_sizes:
+            self.predict(np.zeros((n, s.channels, s.input_size, s.input_size), np.float32))
+        log.info("warmed up %s at batch sizes %s", self.path.name, batch_sizes)

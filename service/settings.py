@@ -1,0 +1,66 @@
+"""Service settings: one object, environment prefix ``GRASP_``, built at start-up and passed down.
+
+Tests build their own (``Settings(max_batch_size=4, ...)``); nothing reads the
+environment after start-up.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+#: The bundled default model (``default.json`` beside it).
+DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.onnx"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="GRASP_", extra="ignore", protected_namespaces=())
+
+    host: str = Field(default="127.0.0.1", description="address both servers bind; 127.0.0.1 unless told otherwise")
+    http_port: int = Field(default=8000, ge=0, le=65535, description="0 picks a free port")
+    grpc_port: int = Field(default=50051, ge=0, le=65535, description="0 picks a free port")
+    model: Path = Field(default=DEFAULT_MODEL, description="MODEL.onnx; its card MODEL.json sits beside it")
+
+    max_batch_size: int = Field(default=16, ge=1, description="1 turns batching off")
+    max_batch_delay_ms: float = Field(
+        default=5.0, ge=0, description="longest wait for a batch to fill, counted from its oldest request"
+    )
+    max_queue: int = Field(default=64, ge=1, description="requests waiting for inference; a full queue rejects at once")
+    request_timeout_ms: float = Field(default=2000.0, gt=0, description="per-request deadline, from arrival")
+    retry_after_s: int = Field(default=1, ge=0, description="Retry-After sent with 503")
+
+    intra_op_threads: int = Field(default=0, ge=0, description="onnxruntime intra-op threads; 0 = the machine's cores")
+    intra_op_spinning: bool = Field(
+        default=False, description="let onnxruntime threads spin between ops (steals CPU from decoding when off-peak)"
+    )
+    preprocess_workers: int = Field(
+        default=0, ge=0, description="threads decoding and preprocessing; 0 = the machine's cores"
+    )
+    stream_window: int = Field(default=4, ge=1, description="frames of one StreamDetect stream processed at once")
+
+    max_body_bytes: int = Field(default=32 * 1024 * 1024, ge=1024, description="largest HTTP request body")
+    max_image_pixels: int = Field(
+        default=4096 * 4096, ge=1, description="largest image (width x height), checked first"
+    )
+    grpc_max_message_bytes: int = Field(
+        default=16 * 1024 * 1024,
+        ge=1024,
+        description="largest gRPC message (a raw 1280x720 RGB + float32 depth is 6.5 MB)",
+    )
+    max_top_k: int = Field(default=100, ge=1, description="largest top_k a request may ask for")
+    default_top_k: int = Field(default=5, ge=1)
+
+    shutdown_grace_s: float = Field(default=10.0, ge=0, description="time to finish in-flight work after SIGTERM")
+    log_level: str = "info"
+
+    def cpu_threads(self, value: int) -> int:
+        """``0`` -> the cores this process may use."""
+        if value > 0:
+            return value
+        try:
+            return max(1, len(os.sched_getaffinity(0)))
+        except AttributeError:  # not on Linux
+            return max(1, os.cpu_count() or 1)

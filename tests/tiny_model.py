@@ -1,0 +1,154 @@
+"""Small, valid ONNX grasp models built with ``onnx.helper`` (no torch), with their model cards.
+
+* :func:`make_model` ``head="multigrasp"``: input ``(N, 3, 224, 224)`` -> a
+  stride-32 convolution -> ``grasp`` ``(N, 7, 7, 7)``; ``head="direct"``:
+  global mean -> Gemm -> Sigmoid -> ``grasp`` ``(N, 6)``. With ``labels``, also
+  ``class_logits`` ``(N, C)`` (global mean -> Gemm). The ONNX names are
+  deliberately not the card's defaults, so the runtime must read them from the
+  card. Batch axis dynamic.
+* ``width > 0`` inserts a stack of 3x3 stride-2 convolutions of that width in
+  front of the head: a model of realistic cost for benchmarks.
+* Plain fakes over the runtime's interface (``card``, ``spec``, ``predict``):
+  :class:`GatedRuntime` holds every batch until released and records batch
+  sizes; :class:`FailingRuntime` raises for batches that hold a chosen input.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from service.card import ModelCard, OnnxInfo, save_card
+from service.preprocess import PreprocessSpec
+from service.runtime import Outputs, Runtime
+
+LABELS = ["container", "tool", "food box"]
+INPUT, GRASP, CLASS = "rgbd_in", "grasp_map", "category_logits"
+
+
+def _init(name: str, arr: npt.ArrayLike) -> onnx.TensorProto:
+    return numpy_helper.from_array(np.asarray(arr, np.float32), name)
+
+
+def make_model(
+    directory: Path,
+    head: str = "multigrasp",
+    labels: list[str] | None = None,
+    name: str = "tiny",
+    width: int = 0,
+    seed: int = 0,
+) -> Path:
+    """Write ``directory/<name>.onnx`` and its card ``<name>.json``; returns the ``.onnx`` path."""
+    rng = np.random.default_rng(seed)
+    spec = PreprocessSpec()
+    c, s, grid = spec.channels, spec.input_size, 7
+    nodes: list[onnx.NodeProto] = []
+    inits: list[onnx.TensorProto] = []
+    feat, feat_c, stride_left = INPUT, c, 32
+    for i in range(5 if width else 0):
+        w = rng.normal(0, (2.0 / (feat_c * 9)) ** 0.5, (width, feat_c, 3, 3))
+        inits += [_init(f"w{i}", w), _init(f"b{i}", np.zeros(width))]
+        nodes.append(helper.make_node("Conv", [feat, f"w{i}", f"b{i}"], [f"c{i}"], pads=[1, 1, 1, 1], strides=[2, 2]))
+        nodes.append(helper.make_node("Relu", [f"c{i}"], [f"r{i}"]))
+        feat, feat_c, stride_left = f"r{i}", width, stride_left // 2
+    outputs = []
+    if head == "multigrasp":
+        k = stride_left
+        # The heatmap logit varies from cell to cell; the geometry only a little around its bias.
+        fan_in = feat_c * k * k
+        w = (
+            rng.normal(0, 1.0, (7, feat_c, k, k))
+            * (np.array([1.0, 0.1, 0.1, 0.05, 0.05, 0.5, 0.5]) / fan_in**0.5)[:, None, None, None]
+        )
+        # logit, dx, dy, h, w, sin 2t, cos 2t: sizes around a sixth of the input, angles varied.
+        b = np.array([0.0, 0.5, 0.5, 0.15, 0.25, 0.0, 1.0])
+        inits += [_init("wg", w), _init("bg", b)]
+        nodes.append(helper.make_node("Conv", [feat, "wg", "bg"], [GRASP], strides=[k, k]))
+        outputs.append(helper.make_tensor_value_info(GRASP, TensorProto.FLOAT, ["N", 7, grid, grid]))
+    elif head == "direct":
+        nodes.append(helper.make_node("ReduceMean", [feat], ["gm"], axes=[2, 3], keepdims=0))
+        inits += [_init("wd", rng.normal(0, 0.3, (feat_c, 6))), _init("bd", np.array([0, 0, -1.5, -1.0, 0, 2.0]))]
+        nodes.append(helper.make_node("Gemm", ["gm", "wd", "bd"], ["dl"]))
+        nodes.append(helper.make_node("Sigmoid", ["dl"], [GRASP]))
+        outputs.append(helper.make_tensor_value_info(GRASP, TensorProto.FLOAT, ["N", 6]))
+    else:
+        raise ValueError(head)
+    if labels:
+        nodes.append(helper.make_node("ReduceMean", [feat], ["cm"], axes=[2, 3], keepdims=0))
+        inits += [_init("wc", rng.normal(0, 1.0, (feat_c, len(labels)))), _init("bc", np.zeros(len(labels)))]
+        nodes.append(helper.make_node("Gemm", ["cm", "wc", "bc"], [CLASS]))
+        outputs.append(helper.make_tensor_value_info(CLASS, TensorProto.FLOAT, ["N", len(labels)]))
+    graph = helper.make_graph(
+        nodes,
+        f"{name}_{head}",
+        [helper.make_tensor_value_info(INPUT, TensorProto.FLOAT, ["N", c, s, s])],
+        outputs,
+        initializer=inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="tests.tiny_model")
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"{name}.onnx"
+    onnx.save(model, str(path))
+    card = ModelCard(
+        name=name,
+        version="0.0.1-test",
+        description="test model built by tests/tiny_model.py",
+        backbone=f"conv{width}" if width else "none",
+        head=head,
+        grid=grid if head == "multigrasp" else None,
+        categories=list(labels or []),
+        preprocess=spec.to_dict(),
+        onnx=OnnxInfo(file=path.name, input=INPUT, grasp_output=GRASP, class_output=CLASS if labels else None),
+    ).check()
+    save_card(card, path.with_suffix(".json"))
+    return path
+
+
+class GatedRuntime:
+    """Wraps a runtime; each ``predict`` waits for :attr:`gate` (a threading.Event) and records its batch size."""
+
+    def __init__(self, inner: Runtime, open_: bool = True) -> None:
+        self.inner = inner
+        self.card = inner.card
+        self.spec = inner.spec
+        self.gate = threading.Event()
+        if open_:
+            self.gate.set()
+        self.entered = threading.Event()
+        self.batch_sizes: list[int] = []
+        self._lock = threading.Lock()
+
+    def predict(self, batch: npt.NDArray[np.float32]) -> Outputs:
+        self.entered.set()
+        self.gate.wait(timeout=30)
+        with self._lock:
+            self.batch_sizes.append(len(batch))
+        return self.inner.predict(batch)
+
+
+class FailingRuntime:
+    """Wraps a runtime; raises ``RuntimeError`` for any batch holding a sample whose mean is below ``threshold``.
+
+    A black RGB image with flat depth preprocesses to a strongly negative mean
+    (ImageNet normalisation), a poison input no real photo produces.
+    """
+
+    def __init__(self, inner: Runtime, threshold: float = -1.5) -> None:
+        self.inner = inner
+        self.card = inner.card
+        self.spec = inner.spec
+        self.threshold = threshold
+        self.failed_batches = 0
+
+    def predict(self, batch: npt.NDArray[np.float32]) -> Outputs:
+        if (batch.reshape(len(batch), -1).mean(axis=1) < self.threshold).any():
+            self.failed_batches += 1
+            raise RuntimeError("injected inference failure")
+        return self.inner.predict(batch)
