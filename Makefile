@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint typecheck pytest serve venv clean bench
+.PHONY: test lint typecheck pytest serve venv clean bench ci-deps scale-demo default-model model-bench
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -21,16 +21,34 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy service training export client
 
-pytest: $(STAMP)
+pytest: $(STAMP) ci-deps
 	$(BIN)/pytest
 
 test: lint typecheck pytest
 
+# System packages the tests need (nginx, envsubst, docker-compose from Debian); skips what is there.
+ci-deps:
+	bash scripts/ci-deps.sh
+
+# Two grasp-serve replicas behind nginx (deploy/nginx/grasp.conf.template), load over HTTP and gRPC,
+# one replica killed mid-test. SCALE_DEMO_ARGS e.g. --duration 10 --concurrency 8 --json out/scale.json
+scale-demo: $(STAMP) ci-deps
+	$(BIN)/python deploy/scale_demo.py $(SCALE_DEMO_ARGS)
+
 serve: $(STAMP)
-	@echo "grasp-serve is not built yet (see the service issue)"; exit 1
+	$(BIN)/grasp-serve $(SERVE_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python bench/preprocess_bench.py
+
+# Rebuilds service/models/default.onnx + default.json from scratch (export/default_model.py; log in runs/).
+default-model: $(STAMP)
+	mkdir -p runs
+	bash -o pipefail -c 'nice -n 10 $(BIN)/python -m export.default_model $(DEFAULT_MODEL_ARGS) 2>&1 | tee runs/default-model.log'
+
+# fp32 vs int8 speed and held-out accuracy (README "Export and the default model").
+model-bench: $(STAMP)
+	$(BIN)/python bench/model_bench.py $(MODEL_BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# System packages the test suite needs beyond the virtualenv, from Debian (idempotent: installs only
+# what is missing, does nothing when everything is there). `make test` runs it before pytest.
+#
+#   nginx           the load balancer of tests/test_deploy.py and `make scale-demo` (deploy/nginx/)
+#   envsubst        renders deploy/nginx/grasp.conf.template, as the nginx image does (gettext-base)
+#   docker-compose  `docker-compose config` validates docker-compose.yml (no Docker engine needed)
+#   chromium        headless browser of tests/test_demo_browser.py (the demo page), driven through
+#   chromedriver    chromium-driver by Selenium; fonts-liberation so its screenshots have legible text
+#
+# Without root or apt-get it says what is missing and exits 0: the tests that need a missing tool
+# then skip, naming it.
+set -euo pipefail
+
+declare -A package_of=([nginx]=nginx [envsubst]=gettext-base [docker-compose]=docker-compose
+    [chromium]=chromium [chromedriver]=chromium-driver)
+missing=()
+for tool in nginx envsubst docker-compose chromium chromedriver; do
+    # nginx lives in /usr/sbin, which a non-root PATH may lack.
+    if ! command -v "$tool" >/dev/null 2>&1 && ! [ -x "/usr/sbin/$tool" ]; then
+        missing+=("${package_of[$tool]}")
+    fi
+done
+[ -d /usr/share/fonts/truetype/liberation ] || missing+=(fonts-liberation)
+
+if [ ${#missing[@]} -eq 0 ]; then
+    exit 0
+fi
+
+if [ "$(id -u)" -ne 0 ] || ! command -v apt-get >/dev/null 2>&1; then
+    echo "ci-deps: missing ${missing[*]} (install them with apt-get as root); tests that need them will skip" >&2
+    exit 0
+fi
+
+echo "ci-deps: installing ${missing[*]}" >&2
+export DEBIAN_FRONTEND=noninteractive
+# The nginx package would start a system nginx on port 80 where an init system runs: keep it from
+# starting any service (Debian's policy-rc.d convention), and put things back afterwards.
+policy=/usr/sbin/policy-rc.d
+if [ ! -e "$policy" ]; then
+    printf '#!/bin/sh\nexit 101\n' >"$policy"
+    chmod +x "$policy"
+    trap 'rm -f "$policy"' EXIT
+fi
+apt-get update -qq
+# --no-install-recommends: docker-compose would otherwise pull in the whole Docker engine.
+apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
