@@ -1,0 +1,1 @@
+"""Runnable examples of the grasp client (``python -m client.examples.robot_loop --help``)."""

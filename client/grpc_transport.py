@@ -1,0 +1,335 @@
+"""gRPC transport of the grasp client (``grasp.v1.GraspDetector``), sync and asyncio.
+
+Raw pixels are the default encoding: the camera's arrays go on the wire as
+they are, with their shape and dtype, so neither side pays for PNG encoding or
+decoding (DESIGN.md "Performance notes"); ``encoding="encoded"`` sends PNG/JPEG
+(and the depth file's own bytes) instead.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import queue
+import threading
+from collections import deque
+from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator
+from typing import Any
+
+import grpc
+import grpc.aio
+import numpy as np
+
+from client.frames import Frame
+from client.http_transport import DetectOptions
+from client.retry import RetryPolicy
+from client.types import Category, DeadlineExceeded, Detection, Grasp, GraspError, Pose, Unavailable
+from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
+from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
+
+ENCODINGS = ("raw", "encoded")
+_MAX_MESSAGE = 64 * 1024 * 1024
+
+# The channel's own reconnect backoff starts at 1 s by default, and while it waits every RPC fails
+# at once with UNAVAILABLE, so the client's retries would find it down long after the server is
+# up. A short reconnect backoff leaves the pacing to the client's retry policy.
+CHANNEL_OPTIONS: list[tuple[str, Any]] = [
+    ("grpc.max_send_message_length", _MAX_MESSAGE),
+    ("grpc.max_receive_message_length", _MAX_MESSAGE),
+    ("grpc.initial_reconnect_backoff_ms", 50),
+    ("grpc.min_reconnect_backoff_ms", 50),
+    ("grpc.max_reconnect_backoff_ms", 1000),
+]
+
+_DTYPES = {
+    np.dtype(np.uint8): pb.DTYPE_UINT8,
+    np.dtype(np.uint16): pb.DTYPE_UINT16,
+    np.dtype(np.float32): pb.DTYPE_FLOAT32,
+}
+
+
+def raw_image(arr: np.ndarray) -> pb.Image:
+    a = np.ascontiguousarray(arr)
+    if a.dtype not in _DTYPES:
+        raise ValueError(f"raw images must be uint8, uint16 or float32, got {a.dtype}")
+    channels = 1 if a.ndim == 2 else a.shape[2]
+    # The wire is little-endian (proto comment); numpy's native order on every platform we run on.
+    data = a.astype(a.dtype.newbyteorder("<"), copy=False).tobytes()
+    return pb.Image(
+        raw=pb.RawImage(data=data, height=a.shape[0], width=a.shape[1], channels=channels, dtype=_DTYPES[a.dtype])
+    )
+
+
+def build_request(
+    frame: Frame,
+    opts: DetectOptions,
+    encoding: str = "raw",
+    rgb_format: str = "png",
+    sequence: int = 0,
+    freshest_only: bool = False,
+) -> pb.DetectRequest:
+    """A ``DetectRequest`` for one frame (the load test builds these once per payload)."""
+    if encoding not in ENCODINGS:
+        raise ValueError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
+    if encoding == "raw":
+        rgb, depth = raw_image(frame.rgb_array()), raw_image(frame.depth_array())
+    else:
+        rgb, depth = pb.Image(encoded=frame.rgb_bytes(rgb_format)), pb.Image(encoded=frame.depth_bytes())
+    req = pb.DetectRequest(rgb=rgb, depth=depth, top_k=opts.top_k, sequence=sequence, freshest_only=freshest_only)
+    if opts.depth_scale is not None:
+        req.depth_scale = opts.depth_scale
+    if opts.camera is not None:
+        c = opts.camera
+        req.camera.CopyFrom(pb.CameraIntrinsics(fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy))
+    frame_id = opts.frame_id if opts.frame_id is not None else frame.frame_id
+    if frame_id:
+        req.frame_id = frame_id
+    return req
+
+
+def to_detection(resp: pb.DetectResponse, frame_id: str | None = None) -> Detection:
+    grasps = []
+    for g in resp.grasps:
+        pose = None
+        if g.HasField("pose"):
+            p = g.pose
+            pose = Pose(x=p.x, y=p.y, z=p.z, yaw=p.yaw, width=p.width, frame_id=p.frame_id)
+        grasps.append(
+            Grasp(
+                x=g.x,
+                y=g.y,
+                theta=g.theta,
+                width=g.width,
+                height=g.height,
+                score=g.score,
+                corners=tuple((c.x, c.y) for c in g.corners),
+                pose=pose,
+            )
+        )
+    return Detection(
+        model_name=resp.model.name,
+        model_version=resp.model.version,
+        grasps=tuple(grasps),
+        categories=tuple(Category(c.label, c.score) for c in resp.categories),
+        timing_ms=dict(resp.timing_ms),
+        frame_id=frame_id,
+        sequence=resp.sequence,
+    )
+
+
+def map_rpc_error(exc: grpc.RpcError) -> GraspError:
+    code = exc.code() if hasattr(exc, "code") else grpc.StatusCode.UNKNOWN
+    details = (exc.details() if hasattr(exc, "details") else None) or str(code)
+    if code == grpc.StatusCode.UNAVAILABLE:
+        return Unavailable(details)
+    if code == grpc.StatusCode.DEADLINE_EXCEEDED:
+        return DeadlineExceeded(details)
+    return GraspError(code.name, details)
+
+
+def grpc_address(target: str) -> str:
+    """``grpc://host:port`` -> ``host:port``."""
+    return target.removeprefix("grpc://").rstrip("/")
+
+
+class _Pending:
+    """Frames sent on a stream and not yet answered, oldest first, with their sequence numbers."""
+
+    def __init__(self) -> None:
+        self.items: deque[tuple[int, pb.DetectRequest, str | None]] = deque()
+
+    def match(self, sequence: int) -> str | None:
+        # With freshest_only the server answers only the newest of the frames that queued up:
+        # the older ones are dropped here, unanswered, as the proto describes.
+        while self.items and self.items[0][0] != sequence:
+            self.items.popleft()
+        if not self.items:
+            raise GraspError("INTERNAL", f"response for sequence {sequence}, which was never sent")
+        return self.items.popleft()[2]
+
+
+def _expire(flag: threading.Event, call: Any) -> None:
+    flag.set()
+    call.cancel()
+
+
+class GrpcTransport:
+    """Blocking transport over one channel."""
+
+    def __init__(self, target: str, encoding: str = "raw", rgb_format: str = "png") -> None:
+        if encoding not in ENCODINGS:
+            raise ValueError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
+        self.encoding, self.rgb_format = encoding, rgb_format
+        self._channel = grpc.insecure_channel(grpc_address(target), options=CHANNEL_OPTIONS)
+        self._stub = pb_grpc.GraspDetectorStub(self._channel)
+
+    def detect(self, frame: Frame, opts: DetectOptions, timeout_s: float | None) -> Detection:
+        req = build_request(frame, opts, self.encoding, self.rgb_format)
+        try:
+            resp = self._stub.Detect(req, timeout=timeout_s)
+        except grpc.RpcError as exc:
+            raise map_rpc_error(exc) from exc
+        return to_detection(resp, req.frame_id or None)
+
+    def stream(
+        self,
+        frames: Iterable[Frame],
+        opts: DetectOptions,
+        frame_timeout_s: float | None,
+        retry: RetryPolicy,
+        window: int = 1,
+        freshest_only: bool = False,
+    ) -> Iterator[Detection]:
+        """Results in frame order. A stream that drops with ``UNAVAILABLE`` is reopened (with backoff)
+        and its unanswered frames are sent again, so no frame is lost or answered twice."""
+        source = iter(frames)
+        pending = _Pending()
+        next_seq, exhausted, attempt = 0, False, 0
+        while True:
+            requests: queue.SimpleQueue[pb.DetectRequest | None] = queue.SimpleQueue()
+
+            def request_iter(q: queue.SimpleQueue[pb.DetectRequest | None] = requests) -> Iterator[pb.DetectRequest]:
+                while (r := q.get()) is not None:
+                    yield r
+
+            call = self._stub.StreamDetect(request_iter())
+            timed_out = threading.Event()
+            try:
+                for _, req, _ in pending.items:
+                    requests.put(req)
+                if exhausted:
+                    requests.put(None)
+                while True:
+                    while not exhausted and len(pending.items) < window:
+                        try:
+                            frame = next(source)
+                        except StopIteration:
+                            exhausted = True
+                            requests.put(None)
+                            break
+                        seq = frame.sequence if frame.sequence is not None else next_seq
+                        next_seq = seq + 1
+                        req = build_request(frame, opts, self.encoding, self.rgb_format, seq, freshest_only)
+                        pending.items.append((seq, req, req.frame_id or None))
+                        requests.put(req)
+                    if not pending.items:
+                        # Read the server's end of the stream, so the call ends OK rather than cancelled.
+                        with contextlib.suppress(grpc.RpcError, StopIteration):
+                            next(call)
+                        return
+                    timer = None
+                    if frame_timeout_s is not None:
+                        # A per-frame deadline: the sync API has no timeout on next(), so a timer cancels the call.
+                        timer = threading.Timer(frame_timeout_s, _expire, (timed_out, call))
+                        timer.daemon = True
+                        timer.start()
+                    try:
+                        resp = next(call)
+                    except StopIteration:
+                        raise Unavailable("the server ended the stream before answering every frame") from None
+                    finally:
+                        if timer is not None:
+                            timer.cancel()
+                    frame_id = pending.match(resp.sequence)
+                    attempt = 0
+                    yield to_detection(resp, frame_id)
+            except grpc.RpcError as exc:
+                if timed_out.is_set():
+                    raise DeadlineExceeded(f"no answer to a frame within {frame_timeout_s} s") from exc
+                err = map_rpc_error(exc)
+                attempt += 1
+                if not isinstance(err, Unavailable) or attempt >= retry.max_attempts:
+                    raise err from exc
+                threading.Event().wait(retry.backoff(attempt - 1))
+            finally:
+                requests.put(None)
+                call.cancel()
+
+    def close(self) -> None:
+        self._channel.close()
+
+
+async def _aiter(frames: Iterable[Frame] | AsyncIterable[Frame]) -> AsyncIterator[Frame]:
+    if isinstance(frames, AsyncIterable):
+        async for f in frames:
+            yield f
+    else:
+        for f in frames:
+            yield f
+
+
+class AsyncGrpcTransport:
+    """Asyncio transport over one ``grpc.aio`` channel."""
+
+    def __init__(self, target: str, encoding: str = "raw", rgb_format: str = "png") -> None:
+        if encoding not in ENCODINGS:
+            raise ValueError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
+        self.encoding, self.rgb_format = encoding, rgb_format
+        self._channel = grpc.aio.insecure_channel(grpc_address(target), options=CHANNEL_OPTIONS)
+        self._stub = pb_grpc.GraspDetectorStub(self._channel)
+
+    async def detect(self, frame: Frame, opts: DetectOptions, timeout_s: float | None) -> Detection:
+        req = build_request(frame, opts, self.encoding, self.rgb_format)
+        try:
+            resp = await self._stub.Detect(req, timeout=timeout_s)
+        except grpc.RpcError as exc:
+            raise map_rpc_error(exc) from exc
+        return to_detection(resp, req.frame_id or None)
+
+    async def stream(
+        self,
+        frames: Iterable[Frame] | AsyncIterable[Frame],
+        opts: DetectOptions,
+        frame_timeout_s: float | None,
+        retry: RetryPolicy,
+        window: int = 1,
+        freshest_only: bool = False,
+    ) -> AsyncIterator[Detection]:
+        """As :meth:`GrpcTransport.stream`, for asyncio."""
+        source = _aiter(frames)
+        pending = _Pending()
+        next_seq, exhausted, attempt = 0, False, 0
+        while True:
+            call = self._stub.StreamDetect()
+            try:
+                for _, req, _ in pending.items:
+                    await call.write(req)
+                if exhausted:
+                    await call.done_writing()
+                while True:
+                    while not exhausted and len(pending.items) < window:
+                        try:
+                            frame = await anext(source)
+                        except StopAsyncIteration:
+                            exhausted = True
+                            await call.done_writing()
+                            break
+                        seq = frame.sequence if frame.sequence is not None else next_seq
+                        next_seq = seq + 1
+                        req = build_request(frame, opts, self.encoding, self.rgb_format, seq, freshest_only)
+                        pending.items.append((seq, req, req.frame_id or None))
+                        await call.write(req)
+                    if not pending.items:
+                        with contextlib.suppress(grpc.RpcError, TimeoutError):
+                            await asyncio.wait_for(call.read(), frame_timeout_s)
+                        return
+                    try:
+                        resp = await asyncio.wait_for(call.read(), frame_timeout_s)
+                    except TimeoutError:
+                        raise DeadlineExceeded(f"no answer to a frame within {frame_timeout_s} s") from None
+                    if resp is grpc.aio.EOF:
+                        raise Unavailable("the server ended the stream before answering every frame")
+                    frame_id = pending.match(resp.sequence)
+                    attempt = 0
+                    yield to_detection(resp, frame_id)
+            except grpc.RpcError as exc:
+                err = map_rpc_error(exc)
+                attempt += 1
+                if not isinstance(err, Unavailable) or attempt >= retry.max_attempts:
+                    raise err from exc
+                await asyncio.sleep(retry.backoff(attempt - 1))
+            finally:
+                call.cancel()
+
+    async def close(self) -> None:
+        await self._channel.close()
