@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint typecheck pytest serve venv clean bench ci-deps scale-demo default-model model-bench
+.PHONY: test lint typecheck pytest serve venv clean bench ci-deps scale-demo default-model model-bench soak overload
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -49,6 +49,15 @@ default-model: $(STAMP)
 # fp32 vs int8 speed and held-out accuracy (README "Export and the default model").
 model-bench: $(STAMP)
 	$(BIN)/python bench/model_bench.py $(MODEL_BENCH_ARGS)
+
+# README "Reliability": 10 min at ~70% of measured capacity (HTTP, gRPC unary and streams, cancelled streams,
+# mid-request disconnects); prints requests, RSS slope, fds and threads. CI runs 60 s (tests/test_soak.py).
+soak: $(STAMP)
+	$(BIN)/python bench/soak.py soak --duration $(or $(SOAK_DURATION),600) $(SOAK_ARGS)
+
+# Open loop at ~2x measured capacity, then recovery (CI: tests/test_overload.py, 30 s).
+overload: $(STAMP)
+	$(BIN)/python bench/soak.py overload --duration $(or $(OVERLOAD_DURATION),30) $(OVERLOAD_ARGS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

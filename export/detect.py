@@ -1,0 +1,113 @@
+"""``grasp-detect RGB DEPTH [--model ...] [--out overlay.png]``: one image through the service's pipeline.
+
+Prints the ranked grasps (image pixels; ``theta`` in degrees, the closing
+direction against the image x axis, y down) and the category probabilities,
+and draws the grasps on the RGB image with :func:`service.draw.draw_grasps`:
+the best grasp thick, on top and with a centre dot, the others faint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from export.eval import resolve_model
+from service.draw import draw_grasps
+from service.errors import ServiceError
+from service.geometry import params_to_corners
+from service.pipeline import decode_images, prepare, rank
+from service.runtime import ModelLoadError, OnnxRuntime
+from service.settings import Settings
+
+
+def detect(
+    runtime: OnnxRuntime, rgb_bytes: bytes, depth_bytes: bytes, top_k: int = 5, depth_scale: float | None = None
+) -> dict[str, Any]:
+    """``{"grasps": [{x, y, theta, width, height, score, corners}], "categories": [{label, score}], "rgb": array}``."""
+    rgb, depth = decode_images(rgb_bytes, depth_bytes, depth_scale)
+    x, box = prepare(rgb, depth, runtime.card)
+    out = runtime.predict(x[None])
+    params, scores, cats = rank({k: v[0] for k, v in out.items()}, box, runtime.card, top_k=top_k)
+    corners = params_to_corners(params)
+    grasps = [
+        {
+            "x": float(p[0]),
+            "y": float(p[1]),
+            "theta": float(p[2]),
+            "height": float(p[3]),
+            "width": float(p[4]),
+            "score": float(s),
+            "corners": c.round(2).tolist(),
+        }
+        for p, s, c in zip(params, scores, corners, strict=True)
+    ]
+    return {"grasps": grasps, "categories": [{"label": lab, "score": p} for lab, p in cats], "rgb": rgb}
+
+
+def overlay(result: dict[str, Any]) -> np.ndarray:
+    """The RGB image with the result's grasps drawn (best one standing out)."""
+    corners = np.array([g["corners"] for g in result["grasps"]], dtype=np.float64).reshape(-1, 4, 2)
+    scores = np.array([g["score"] for g in result["grasps"]], dtype=np.float64)
+    return draw_grasps(result["rgb"], corners, scores, best_first=True)
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="grasp-detect", description="Detect grasps in one RGB-D image and draw them.")
+    p.add_argument("rgb", help="RGB image (PNG/JPEG, 8-bit)")
+    p.add_argument("depth", help="depth image (16-bit PNG in mm, float32 TIFF in m, or .npy)")
+    p.add_argument("--model", default="default", help="MODEL.onnx (card beside it) or 'default' (the bundled model)")
+    p.add_argument("--out", help="write the overlay PNG here")
+    p.add_argument("--top-k", type=int, default=5, help="grasps to print and draw")
+    p.add_argument("--depth-scale", type=float, default=None, help="metres per stored depth unit")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.top_k < 1:
+        print("grasp-detect: error: --top-k must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        runtime = OnnxRuntime(resolve_model(args.model), Settings(intra_op_threads=args.threads))
+        result = detect(
+            runtime, Path(args.rgb).read_bytes(), Path(args.depth).read_bytes(), args.top_k, args.depth_scale
+        )
+    except (ModelLoadError, ServiceError, OSError) as exc:
+        print(f"grasp-detect: error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps({k: v for k, v in result.items() if k != "rgb"}, indent=2))
+    else:
+        card = runtime.card
+        print(f"model {card.name} {card.version} ({card.onnx.precision}); {args.rgb}")
+        print(f"{'rank':>4} {'score':>6} {'x':>7} {'y':>7} {'theta':>7} {'width':>7} {'height':>7}")
+        for i, g in enumerate(result["grasps"], start=1):
+            print(
+                f"{i:>4} {g['score']:>6.3f} {g['x']:>7.1f} {g['y']:>7.1f} {np.rad2deg(g['theta']):>6.1f}° "
+                f"{g['width']:>7.1f} {g['height']:>7.1f}"
+            )
+        if result["categories"]:
+            print("categories: " + ", ".join(f"{c['label']} {c['score']:.2f}" for c in result["categories"][:3]))
+    if args.out:
+        img = overlay(result)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(args.out), np.ascontiguousarray(img[..., ::-1])):
+            print(f"grasp-detect: error: could not write {args.out}", file=sys.stderr)
+            return 1
+        print(f"wrote {args.out} ({img.shape[1]}x{img.shape[0]})")
+    return 0
+
+
+def cli() -> None:
+    sys.exit(main(get_args_parser().parse_args()))
+
+
+if __name__ == "__main__":
+    cli()

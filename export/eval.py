@@ -1,0 +1,156 @@
+"""``grasp-eval --model MODEL.onnx|default --data PATH [--json OUT]``: evaluate a model as the service runs it.
+
+Every labelled image under ``PATH`` (Cornell or Jacquard layout, detected by
+:func:`training.data.sources.discover`; ``cornell:PATH`` / ``jacquard:PATH`` name it)
+goes through the service's own steps,
+:func:`service.pipeline.decode_images` (from the files' bytes),
+:func:`service.pipeline.prepare`, :class:`service.runtime.OnnxRuntime` at batch 1
+and :func:`service.pipeline.rank`; torch is never involved.
+
+Metrics (DESIGN.md, "Evaluation"):
+
+* ``grasp_accuracy``: fraction of images whose top-ranked grasp is correct
+  under the rectangle metric (angle within 30 degrees and IoU > 0.25 with at
+  least one positive rectangle), computed in the pixels of the original image;
+* ``class_accuracy``: fraction of images with a known category among the
+  model's labels whose arg-max category is right; ``null`` when there are none
+  (Jacquard) or the model has no class head;
+* ``ms_per_image``: mean wall time per image of decode + preprocess +
+  inference + ranking (file reading excluded), batch 1, ``--threads`` onnxruntime threads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from export.images import find_records, read_positives
+from service.card import ModelCard
+from service.geometry import is_correct
+from service.pipeline import decode_images, prepare, rank
+from service.runtime import ModelLoadError, OnnxRuntime
+from service.settings import DEFAULT_MODEL, Settings
+from training.data.records import DatasetError, GraspRecord, load_depth
+
+
+def resolve_model(model: str | Path | None) -> Path:
+    """``default`` (or nothing) -> the bundled model; else the path given."""
+    if model is None or str(model) == "default":
+        return DEFAULT_MODEL
+    return Path(model)
+
+
+def _inputs(record: GraspRecord) -> tuple[bytes, bytes | np.ndarray]:
+    rgb = Path(record.rgb_path).read_bytes()
+    if record.depth_path is not None:
+        return rgb, Path(record.depth_path).read_bytes()
+    # A point cloud is not something a client sends: turn it into the depth image it would send.
+    from service.preprocess import decode_rgb
+
+    h, w = decode_rgb(rgb).shape[:2]
+    return rgb, load_depth(record, (h, w))
+
+
+def evaluate(
+    runtime: OnnxRuntime, records: list[GraspRecord], progress: bool = True, warmup: int = 2
+) -> dict[str, Any]:
+    """Run every record through the service's pipeline; returns the summary dict (module docstring)."""
+    card: ModelCard = runtime.card
+    labelled = [(r, read_positives(r)) for r in records]
+    unlabelled = [r.image_id for r, g in labelled if len(g) == 0]
+    labelled = [(r, g) for r, g in labelled if len(g) > 0]
+    if not labelled:
+        raise DatasetError("no image under the data path has a positive grasp rectangle")
+    runtime.warmup((1,) * warmup)
+    per_image: list[dict[str, Any]] = []
+    times: list[float] = []
+    labels = set(card.categories)
+    for rec, gt in tqdm(labelled, desc="grasp-eval", unit="img", disable=not progress):
+        rgb_b, depth_b = _inputs(rec)
+        t0 = time.perf_counter()
+        rgb, depth = decode_images(rgb_b, depth_b)
+        x, box = prepare(rgb, depth, card)
+        out = runtime.predict(x[None])
+        params, scores, cats = rank({k: v[0] for k, v in out.items()}, box, card, top_k=1)
+        times.append(time.perf_counter() - t0)
+        row: dict[str, Any] = {
+            "image": rec.image_id,
+            "source": rec.source,
+            "object_id": rec.object_id,
+            "correct": is_correct(params[0], gt),
+            "top_grasp": [round(float(v), 3) for v in params[0]],
+            "score": float(scores[0]),
+        }
+        if cats and rec.category in labels:
+            row["category"] = rec.category
+            row["predicted_category"] = cats[0][0]
+        per_image.append(row)
+    correct = np.array([r["correct"] for r in per_image])
+    classed = [r for r in per_image if "category" in r]
+    class_acc = float(np.mean([r["category"] == r["predicted_category"] for r in classed])) if classed else None
+    ms = np.asarray(times) * 1000.0
+    return {
+        "images": len(per_image),
+        "grasp_accuracy": float(correct.mean()),
+        "class_accuracy": class_acc,
+        "ms_per_image": float(ms.mean()),
+        "ms_per_image_p50": float(np.percentile(ms, 50)),
+        "ms_per_image_p90": float(np.percentile(ms, 90)),
+        "class_images": len(classed),
+        "unlabelled_skipped": unlabelled,
+        "model": {"name": card.name, "version": card.version, "precision": card.onnx.precision},
+        "per_image": per_image,
+    }
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="grasp-eval",
+        description="Evaluate an exported model through the service's runtime (rectangle metric, top grasp).",
+    )
+    p.add_argument("--model", default="default", help="MODEL.onnx (card beside it) or 'default' (the bundled model)")
+    p.add_argument("--data", required=True, help="dataset folder, Cornell or Jacquard layout (detected)")
+    p.add_argument("--json", help="write the summary (and per-image results) to this JSON file")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    path = resolve_model(args.model)
+    try:
+        runtime = OnnxRuntime(path, Settings(intra_op_threads=args.threads))
+        records = find_records(args.data)
+        summary = evaluate(runtime, records, progress=not args.no_progress)
+    except (ModelLoadError, DatasetError) as exc:
+        print(f"grasp-eval: error: {exc}", file=sys.stderr)
+        return 1
+    summary["data"] = str(args.data)
+    summary["model"]["path"] = str(path)
+    ca = summary["class_accuracy"]
+    ca_text = "n/a" if ca is None else f"{ca:.1%} of {summary['class_images']}"
+    print(
+        f"{summary['model']['name']} {summary['model']['version']} ({summary['model']['precision']}) on {args.data}: "
+        f"{summary['images']} images, grasp accuracy {summary['grasp_accuracy']:.1%}, "
+        f"class accuracy {ca_text}, "
+        f"{summary['ms_per_image']:.1f} ms/image"
+    )
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
+    return 0
+
+
+def cli() -> None:
+    sys.exit(main(get_args_parser().parse_args()))
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,76 @@
+"""Real labelled images for export checks, calibration and evaluation, read the way the service reads them.
+
+The dataset layout under a path (Cornell or Jacquard, detected) is found by
+:func:`training.data.sources.discover`; image files are decoded with the
+service's own decoders (:func:`service.preprocess.decode_rgb` and
+:func:`service.preprocess.decode_depth`) from their bytes, as a request's
+files would be. Only a Cornell image whose depth exists as a point cloud
+alone goes through the dataset loader's point-cloud reader.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from service.preprocess import F32, U8, PreprocessSpec, decode_depth, decode_rgb, preprocess
+from training.data.records import (
+    JACQUARD_FORMAT_SOURCES,
+    Corners,
+    DatasetError,
+    GraspRecord,
+    load_depth,
+    read_cornell_rectangles,
+    read_jacquard_grasps,
+)
+
+
+def find_records(path: str | Path) -> list[GraspRecord]:
+    """Every labelled image under ``path``: a folder (Cornell or Jacquard layout, detected) or a data spec
+    (``cornell:PATH``, ``jacquard:PATH``); raises ``DatasetError`` when there is none."""
+    from training.data.sources import parse_source
+
+    try:
+        return list(parse_source(str(path)))
+    except ValueError as exc:
+        if isinstance(exc, DatasetError):
+            raise
+        raise DatasetError(str(exc)) from None
+
+
+def read_rgbd(record: GraspRecord) -> tuple[U8, F32]:
+    """One record's ``(H, W, 3)`` uint8 RGB and ``(H, W)`` float32 depth in metres, via the service's decoders."""
+    rgb = decode_rgb(Path(record.rgb_path).read_bytes())
+    if record.depth_path is not None:
+        depth = decode_depth(Path(record.depth_path).read_bytes())
+    else:
+        depth = load_depth(record, (rgb.shape[0], rgb.shape[1]))
+    return rgb, depth
+
+
+def read_positives(record: GraspRecord) -> Corners:
+    """The record's positive rectangles ``(M, 4, 2)`` in image pixels (NaN rectangles skipped)."""
+    if record.source in JACQUARD_FORMAT_SOURCES:
+        return read_jacquard_grasps(record.pos_path)[0]
+    return read_cornell_rectangles(record.pos_path)[0]
+
+
+def network_inputs(
+    records: Sequence[GraspRecord], spec: PreprocessSpec, limit: int | None = None
+) -> npt.NDArray[np.float32]:
+    """``(N, C, S, S)`` float32 inputs of the first ``limit`` records, preprocessed as the service does (centre crop).
+
+    With ``limit`` smaller than the number of records, the records are taken
+    evenly spread over the list (so that every object of a sorted dataset is represented).
+    """
+    recs = list(records)
+    if limit is not None and limit < len(recs):
+        idx = np.linspace(0, len(recs) - 1, limit).round().astype(int)
+        recs = [recs[i] for i in idx]
+    xs = [preprocess(*read_rgbd(r), spec)[0] for r in recs]
+    if not xs:
+        return np.zeros((0, spec.channels, spec.input_size, spec.input_size), np.float32)
+    return np.stack(xs).astype(np.float32, copy=False)

@@ -1,0 +1,108 @@
+"""torch model -> ONNX file with a dynamic batch axis, checked by onnx's checker.
+
+The graph has one input ``input`` ``(batch, C, S, S)`` float32 and the outputs
+of :mod:`service.decode` under the same names: ``grasp`` and, for a model with
+a class head, ``class_logits``. Weights are stored inside the ``.onnx`` file
+(no external data file), so a model is one file plus its card.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import warnings
+from pathlib import Path
+
+import onnx
+import torch
+from torch import nn
+
+from service.card import OnnxInfo
+
+DEFAULT_OPSET = 18
+INPUT_NAME = "input"
+GRASP_OUTPUT = "grasp"
+CLASS_OUTPUT = "class_logits"
+
+
+class ExportError(RuntimeError):
+    """The export failed a check (ONNX checker, parity, calibration data); the message says which."""
+
+
+def output_names(model: nn.Module, example: torch.Tensor) -> list[str]:
+    """The model's output names in ONNX order: ``grasp`` then ``class_logits`` where the model has it."""
+    with torch.no_grad():
+        out = model(example)
+    if not isinstance(out, dict) or GRASP_OUTPUT not in out:
+        raise ExportError(f"model must return a dict with a {GRASP_OUTPUT!r} entry, got {type(out).__name__}")
+    extra = set(out) - {GRASP_OUTPUT, CLASS_OUTPUT}
+    if extra:
+        raise ExportError(f"model returns unknown outputs {sorted(extra)}; expected {GRASP_OUTPUT!r}, {CLASS_OUTPUT!r}")
+    return [GRASP_OUTPUT] + ([CLASS_OUTPUT] if CLASS_OUTPUT in out else [])
+
+
+class _Ordered(nn.Module):
+    """Returns the model's dict outputs as a tuple in a fixed order, so the ONNX outputs get stable names."""
+
+    def __init__(self, model: nn.Module, names: list[str]) -> None:
+        super().__init__()
+        self.model = model
+        self.names = names
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.model(x)
+        return tuple(out[n] for n in self.names)
+
+
+def export_onnx(
+    model: nn.Module, channels: int, input_size: int, path: str | Path, opset: int = DEFAULT_OPSET
+) -> OnnxInfo:
+    """Export ``model`` (eval mode) to ``path``, run ``onnx.checker`` (full check) and return the card's ONNX entry.
+
+    The batch axis is dynamic (named ``batch``); channels and side are fixed.
+    """
+    if opset < 17:
+        raise ExportError(f"opset must be 17 or newer, got {opset}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = model.eval()
+    # Batch 2 so that the tracer cannot specialise the batch axis to 1.
+    example = torch.zeros(2, channels, input_size, input_size)
+    names = output_names(model, example)
+    wrapped = _Ordered(model, names).eval()
+    batch = torch.export.Dim("batch", min=1, max=4096)
+    # The dynamo exporter prints progress lines and torchvision warnings: keep them out of our output.
+    quiet = io.StringIO()
+    logging.getLogger("torch.onnx").setLevel(logging.ERROR)
+    with warnings.catch_warnings(), contextlib.redirect_stdout(quiet), torch.no_grad():
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(
+            wrapped,
+            (example,),
+            input_names=[INPUT_NAME],
+            output_names=names,
+            dynamic_shapes={"x": {0: batch}},
+            opset_version=opset,
+            dynamo=True,
+            external_data=False,
+            verbose=False,
+        )
+    if program is None:
+        raise ExportError("torch.onnx.export returned no program")
+    proto = program.model_proto
+    proto.producer_name = "grasp-export"
+    onnx.save_model(proto, str(path), save_as_external_data=False)
+    try:
+        onnx.checker.check_model(str(path), full_check=True)
+    except onnx.checker.ValidationError as exc:
+        raise ExportError(f"onnx checker rejected {path}: {exc}") from None
+    actual_opset = next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), opset)
+    return OnnxInfo(
+        file=path.name,
+        input=INPUT_NAME,
+        grasp_output=GRASP_OUTPUT,
+        class_output=CLASS_OUTPUT if CLASS_OUTPUT in names else None,
+        opset=int(actual_opset),
+        precision="fp32",
+    )

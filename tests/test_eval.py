@@ -1,0 +1,80 @@
+"""grasp-eval with the bundled default model on the real images, through the service's runtime and preprocessing."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from export import eval as grasp_eval
+from export.images import read_positives
+from service.geometry import corners_to_params, is_correct
+from service.settings import DEFAULT_MODEL
+from training.data.sources import discover
+
+KEYS = {"images", "grasp_accuracy", "class_accuracy", "ms_per_image"}
+
+
+def constant_grasp_accuracy(root: Path) -> float:
+    """Accuracy of the best fixed guess: a median-sized grasp at the image centre, best of four angles."""
+    recs = discover(root)
+    gts = [read_positives(r) for r in recs]
+    params = np.concatenate([corners_to_params(g) for g in gts])
+    h, w = np.median(params[:, 3]), np.median(params[:, 4])
+    best = 0.0
+    for theta in np.deg2rad([0.0, 45.0, 90.0, -45.0]):
+        hits = []
+        for r, g in zip(recs, gts, strict=True):
+            rows, cols = cv2.imread(str(r.rgb_path)).shape[:2]
+            hits.append(is_correct(np.array([cols / 2, rows / 2, theta, h, w]), g))
+        best = max(best, float(np.mean(hits)))
+    return best
+
+
+def run_eval(data: Path, out: Path, model: str = "default") -> tuple[int, dict]:
+    args = grasp_eval.get_args_parser().parse_args(
+        ["--model", model, "--data", str(data), "--json", str(out), "--no-progress"]
+    )
+    rc = grasp_eval.main(args)
+    return rc, json.loads(out.read_text()) if out.exists() else {}
+
+
+def test_default_model_is_bundled() -> None:
+    assert DEFAULT_MODEL.is_file() and DEFAULT_MODEL.with_suffix(".json").is_file()
+    assert DEFAULT_MODEL.stat().st_size <= 25 * 1024 * 1024
+
+
+def test_eval_default_model_on_cornell(cornell_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc, r = run_eval(cornell_root, tmp_path / "eval.json")
+    assert rc == 0
+    assert set(r) >= KEYS
+    assert r["images"] == 68 and len(r["per_image"]) == 68
+    assert isinstance(r["images"], int)
+    # Far above what a fixed guess scores (0 % on these images): a broken decoder, crop mapping
+    # or channel order would not get there.
+    baseline = constant_grasp_accuracy(cornell_root)
+    assert 0.6 <= r["grasp_accuracy"] <= 1.0 and r["grasp_accuracy"] >= baseline + 0.4, (r["grasp_accuracy"], baseline)
+    assert r["grasp_accuracy"] == pytest.approx(np.mean([p["correct"] for p in r["per_image"]]))
+    # 8 categories: chance is 1/8.
+    assert r["class_accuracy"] is not None and 0.5 <= r["class_accuracy"] <= 1.0
+    assert r["class_images"] == 68
+    assert 0 < r["ms_per_image"] < 1000
+    out = capsys.readouterr().out
+    assert "68 images" in out and "grasp accuracy" in out
+
+
+def test_eval_on_jacquard_has_no_class_accuracy(jacquard_root: Path, tmp_path: Path) -> None:
+    rc, r = run_eval(jacquard_root, tmp_path / "eval.json")
+    assert rc == 0 and set(r) >= KEYS
+    assert r["images"] == 33
+    assert r["class_accuracy"] is None
+    assert r["grasp_accuracy"] > constant_grasp_accuracy(jacquard_root)
+
+
+def test_eval_reports_a_missing_model(cornell_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc, r = run_eval(cornell_root, tmp_path / "eval.json", model=str(tmp_path / "nope.onnx"))
+    assert rc == 1 and r == {}
+    assert "nope.onnx" in capsys.readouterr().err

@@ -1,0 +1,198 @@
+"""grasp-export: a small model from a short real training run -> ONNX + card, parity with torch, int8 close to fp32.
+
+The model is an (ImageNet-initialised) EfficientNet-Lite0 at 64 px with a
+2 x 2 MultiGrasp grid and a class head, trained for two epochs on the real
+Cornell images by ``grasp-train`` itself (about 15 s on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+
+from export import exporter
+from export.images import find_records, network_inputs
+from export.ort_session import make_session, run_batched
+from export.parity import (
+    FP32_ATOL,
+    FP32_RTOL,
+    INT8_MIN_AGREEMENT,
+    fp32_parity,
+    top_grasp_agreement,
+    top_grasps,
+    torch_outputs,
+)
+from service.card import load_card
+from service.geometry import angle_difference
+from service.preprocess import PreprocessSpec
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory, cornell_root: Path) -> Path:
+    from training import train
+
+    out = tmp_path_factory.mktemp("train")
+    args = train.get_args_parser().parse_args(
+        [
+            "--data",
+            f"cornell:{cornell_root}",
+            "--out",
+            str(out),
+            "--backbone",
+            "efficientnet_lite0",
+            "--head",
+            "multigrasp",
+            "--classify",
+            "--grid",
+            "2",
+            "--input-size",
+            "64",
+            "--epochs",
+            "2",
+            "--batch-size",
+            "16",
+            "--optimizer",
+            "adamw",
+            "--lr",
+            "1e-3",
+            "--val-fraction",
+            "0",
+            "--workers",
+            "0",
+            "--threads",
+            "2",
+            "--no-progress",
+            "--no-plot",
+        ]
+    )
+    train.main(args)
+    return out / "last.pt"
+
+
+@pytest.fixture(scope="module")
+def exported(checkpoint: Path, tmp_path_factory: pytest.TempPathFactory, cornell_root: Path) -> Path:
+    out = tmp_path_factory.mktemp("export") / "small.onnx"
+    args = [str(checkpoint), "--out", str(out), "--parity-data", str(cornell_root), "--name", "small"]
+    assert exporter.main(exporter.get_args_parser().parse_args([*args, "--version", "t1"])) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def exported_int8(checkpoint: Path, tmp_path_factory: pytest.TempPathFactory, cornell_root: Path) -> Path:
+    out = tmp_path_factory.mktemp("export8") / "small-int8.onnx"
+    args = [str(checkpoint), "--out", str(out), "--int8", "--calib", str(cornell_root)]
+    assert exporter.main(exporter.get_args_parser().parse_args(args)) == 0
+    return out
+
+
+def test_card_fields(exported: Path, checkpoint: Path) -> None:
+    from training.models import read_checkpoint
+
+    ckpt = read_checkpoint(checkpoint)
+    raw = json.loads(exported.with_suffix(".json").read_text())
+    card = load_card(exported)
+    assert (card.name, card.version) == ("small", "t1")
+    assert (card.backbone, card.head, card.grid) == ("efficientnet_lite0", "multigrasp", 2)
+    assert card.categories == ckpt["categories"] and len(card.categories) == 8
+    spec = card.spec()
+    assert spec == PreprocessSpec.from_dict(ckpt["preprocess"])
+    assert (spec.input_size, spec.layout, spec.channels) == (64, "rgd", 3)
+    assert raw["preprocess"]["mean"] == list(spec.mean) and raw["preprocess"]["std"] == list(spec.std)
+    assert card.onnx.file == "small.onnx" and card.onnx.precision == "fp32"
+    assert card.onnx.class_output == "class_logits" and card.onnx.opset >= 17
+    assert card.onnx.sha256 == exporter.sha256_of(exported)
+    assert card.training["epoch"] == 2
+    assert any("cornell" in d for d in card.training["datasets"])
+    assert card.training["config"]["num_classes"] == 8
+    assert card.parity["fp32_vs_torch"]["ok"] is True
+    assert card.parity["fp32_vs_torch"]["images"] == 32
+
+
+def test_onnx_graph_has_dynamic_batch_and_checks(exported: Path) -> None:
+    model = onnx.load(str(exported))
+    onnx.checker.check_model(model, full_check=True)
+    (inp,) = model.graph.input
+    dims = inp.type.tensor_type.shape.dim
+    assert dims[0].dim_param and [d.dim_value for d in dims[1:]] == [3, 64, 64]
+    assert [o.name for o in model.graph.output] == ["grasp", "class_logits"]
+    assert not list(exported.parent.glob("*.data")), "weights must live inside the .onnx file"
+    sess = make_session(exported)
+    for n in (1, 3, 5):
+        grasp, logits = sess.run(None, {"input": np.zeros((n, 3, 64, 64), np.float32)})
+        assert grasp.shape == (n, 7, 2, 2) and logits.shape == (n, 8)
+
+
+def test_parity_with_torch_on_real_images(exported: Path, checkpoint: Path, jacquard_root: Path) -> None:
+    # Images the export's own check did not use (Jacquard), at a batch size it did not use.
+    from training.models import load_checkpoint
+
+    model, _ = load_checkpoint(checkpoint)
+    spec = load_card(exported).spec()
+    x = network_inputs(find_records(jacquard_root), spec, limit=12)
+    ref = torch_outputs(model, x)
+    got = run_batched(make_session(exported), x, batch_size=5)
+    for k in ("grasp", "class_logits"):
+        assert np.all(np.abs(got[k] - ref[k]) <= FP32_ATOL + FP32_RTOL * np.abs(ref[k])), k
+    # The comparison is not vacuous: the outputs vary across images and a perturbation is caught.
+    assert ref["grasp"].std(axis=0).max() > 1e-3
+    bad = {k: v.copy() for k, v in got.items()}
+    bad["grasp"][0, 3, 0, 0] += 0.05
+    assert fp32_parity(bad, ref)["ok"] is False
+
+
+def test_int8_close_to_fp32_on_real_images(exported: Path, exported_int8: Path, jacquard_root: Path) -> None:
+    card = load_card(exported_int8)
+    assert card.onnx.precision == "int8"
+    agree = card.parity["int8_vs_fp32"]
+    assert agree["top_grasp_agreement"] >= INT8_MIN_AGREEMENT and agree["calibration"]["images"] == 68
+    ops = {n.op_type for n in onnx.load(str(exported_int8)).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    # Stated tolerance on the top grasp, on images outside the calibration set (Jacquard):
+    # (a) the int8 top-ranked grasp matches the fp32 one under the rectangle metric on >= 80 % of images;
+    # (b) where both rank the same cell first, its grasp moves by at most 3 network pixels (of 64) and 10 degrees.
+    x = network_inputs(find_records(jacquard_root), card.spec(), limit=16)
+    f_out = run_batched(make_session(exported), x)
+    q_out = run_batched(make_session(exported_int8), x)
+    report = top_grasp_agreement(q_out, f_out, "multigrasp", 64)
+    assert report["top_grasp_agreement"] >= 0.8, report
+    f, q = top_grasps(f_out["grasp"], "multigrasp", 64), top_grasps(q_out["grasp"], "multigrasp", 64)
+    same = np.array([np.argmax(a[0]) == np.argmax(b[0]) for a, b in zip(f_out["grasp"], q_out["grasp"], strict=True)])
+    assert same.mean() >= 0.5, report
+    centre = np.linalg.norm(f[same, :2] - q[same, :2], axis=1)
+    angle = np.rad2deg(angle_difference(f[same, 2], q[same, 2]))
+    assert centre.max() <= 3.0 and angle.max() <= 10.0, (centre, angle)
+    # Not vacuous: the fp32 model's top grasp changes from image to image.
+    assert np.ptp(f[:, 2]) > np.deg2rad(1.0) or np.ptp(f[:, :2], axis=0).max() > 1.0
+
+
+def test_export_refuses_int8_without_calibration(
+    checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "m.onnx"
+    args = exporter.get_args_parser().parse_args([str(checkpoint), "--out", str(out), "--int8"])
+    assert exporter.main(args) == 1
+    assert "--calib" in capsys.readouterr().err
+    assert not out.exists() and not out.with_suffix(".json").exists()
+
+
+def test_export_needs_real_images_for_parity(checkpoint: Path, tmp_path: Path) -> None:
+    from training.models import read_checkpoint, save_checkpoint
+
+    ckpt = read_checkpoint(checkpoint)
+    ckpt["data"] = {"datasets": [str(tmp_path / "nowhere")]}
+    moved = tmp_path / "moved.pt"
+    save_checkpoint(moved, ckpt)
+    with pytest.raises(exporter.ExportError, match="--parity-data"):
+        exporter.export_checkpoint(moved, tmp_path / "m.onnx", log=lambda *_: None)
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_cli_lists_calibration_choices() -> None:
+    with pytest.raises(SystemExit):
+        exporter.get_args_parser().parse_args(["x.pt", "--out", "m.onnx", "--calib-method", "bogus"])
+    assert isinstance(exporter.get_args_parser(), argparse.ArgumentParser)
