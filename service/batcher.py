@@ -15,7 +15,10 @@ Rules:
   gets :class:`DeadlineExceeded`;
 * one batch is in flight at a time;
 * a future is set only if it is not done, so a cancelled caller is harmless;
-* an exception from the model fails every caller of that batch, and only them.
+* an exception from the model fails every caller of that batch, and only them;
+* a request may name its own ``predict`` (the model it was preprocessed for):
+  a batch only ever holds requests of one model, so a model reload swaps the
+  model between batches, never inside one.
 
 :meth:`MicroBatcher.try_inline` is the fast path for a request that is alone:
 called from the worker thread that just preprocessed it, it runs the model at
@@ -45,6 +48,8 @@ from service.runtime import Outputs
 
 log = logging.getLogger("service.batcher")
 
+Predict = Callable[[npt.NDArray[np.float32]], Outputs]
+
 
 @dataclass
 class BatchResult:
@@ -61,6 +66,7 @@ class _Item:
     x: npt.NDArray[np.float32]
     deadline: float
     future: asyncio.Future[BatchResult]
+    predict: Predict
     enqueued: float = field(default_factory=time.monotonic)
 
 
@@ -123,21 +129,28 @@ class MicroBatcher:
 
     # ------------------------------------------------------------------ callers
 
-    async def submit(self, x: npt.NDArray[np.float32], deadline: float) -> BatchResult:
-        """Queue one sample ``(C, S, S)`` until ``deadline`` (``time.monotonic()`` seconds) and await its row."""
+    async def submit(self, x: npt.NDArray[np.float32], deadline: float, predict: Predict | None = None) -> BatchResult:
+        """Queue one sample ``(C, S, S)`` until ``deadline`` (``time.monotonic()`` seconds) and await its row.
+
+        ``predict``: the model to run it through (default: the batcher's own).
+        """
         if self._closing or self._task is None:
             raise NotReady("the server is shutting down")
         if time.monotonic() >= deadline:
             raise DeadlineExceeded("the request deadline passed before inference")
         if len(self._items) >= self.max_queue:
             raise Overloaded(f"inference queue is full ({self.max_queue} waiting); retry later")
-        item = _Item(x=x, deadline=deadline, future=asyncio.get_running_loop().create_future())
+        item = _Item(
+            x=x, deadline=deadline, future=asyncio.get_running_loop().create_future(), predict=predict or self._predict
+        )
         self._items.append(item)
         self._set_depth()
         self._wakeup.set()
         return await item.future
 
-    def try_inline(self, x: npt.NDArray[np.float32], deadline: float) -> BatchResult | None:
+    def try_inline(
+        self, x: npt.NDArray[np.float32], deadline: float, predict: Predict | None = None
+    ) -> BatchResult | None:
         """From a worker thread: run ``x`` as a batch of one right now if the batcher is idle, else ``None``.
 
         Raises :class:`InferenceError` if the model fails on it.
@@ -152,7 +165,7 @@ class MicroBatcher:
             self._inline_running = True
             t0 = time.monotonic()
             try:
-                out = self._predict(x[None])
+                out = (predict or self._predict)(x[None])
             except Exception as exc:
                 log.exception("inference failed on a batch of 1")
                 raise InferenceError(f"inference failed: {type(exc).__name__}") from None
@@ -168,9 +181,9 @@ class MicroBatcher:
             self._metrics.batch_size.observe(1)
         return BatchResult(outputs={k: v[0] for k, v in out.items()}, batch_size=1, queue_s=0.0, inference_s=t1 - t0)
 
-    def _locked_predict(self, x: npt.NDArray[np.float32]) -> Outputs:
+    def _locked_predict(self, predict: Predict, x: npt.NDArray[np.float32]) -> Outputs:
         with self._infer_lock:
-            return self._predict(x)
+            return predict(x)
 
     # ------------------------------------------------------------------ the task
 
@@ -183,10 +196,12 @@ class MicroBatcher:
             item.future.set_exception(exc)
 
     def _take(self) -> list[_Item]:
-        """Pop up to ``max_batch_size`` live items, oldest first; expired ones get DeadlineExceeded."""
+        """Pop up to ``max_batch_size`` live items of one model, oldest first; expired ones get DeadlineExceeded."""
         now = time.monotonic()
         batch: list[_Item] = []
         while self._items and len(batch) < self.max_batch_size:
+            if batch and self._items[0].predict != batch[0].predict:
+                break  # another model's request (after a reload): it starts the next batch
             item = self._items.popleft()
             if item.future.done():  # the caller was cancelled
                 continue
@@ -228,7 +243,7 @@ class MicroBatcher:
             t0 = time.monotonic()
             try:
                 x = np.stack([it.x for it in batch])
-                out = await loop.run_in_executor(self._executor, self._locked_predict, x)
+                out = await loop.run_in_executor(self._executor, self._locked_predict, batch[0].predict, x)
                 bad = [k for k, v in out.items() if len(v) != len(batch)]
                 if bad:
                     raise ValueError(f"outputs {bad} do not have the batch's {len(batch)} rows")

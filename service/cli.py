@@ -4,8 +4,10 @@
 
 Flags override ``GRASP_*`` environment settings. SIGTERM (or Ctrl-C) stops
 taking new work, finishes what is in flight within ``shutdown_grace_s`` and
-exits 0. A missing or corrupt model fails start-up with one line naming it
-(exit status 2), not a traceback.
+exits 0. SIGHUP reloads the model file (as ``POST /v1/models/reload``; a
+broken file is logged and the old model keeps serving). A missing, corrupt or
+mismatched model fails start-up with one line naming it (exit status 2), not a
+traceback.
 """
 
 from __future__ import annotations
@@ -59,6 +61,15 @@ async def serve(settings: Settings, runtime: OnnxRuntime) -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
+    reloads: set[asyncio.Task[object]] = set()
+
+    def on_hup() -> None:
+        task = loop.create_task(server.detector.reload())
+        reloads.add(task)
+        task.add_done_callback(_reload_done)
+        task.add_done_callback(reloads.discard)
+
+    loop.add_signal_handler(signal.SIGHUP, on_hup)
     await server.start()
     # One line on stdout that scripts (and tests) can wait for.
     host = settings.host
@@ -67,6 +78,12 @@ async def serve(settings: Settings, runtime: OnnxRuntime) -> None:
     await stop.wait()
     log.info("signal received: draining (grace %.1f s)", settings.shutdown_grace_s)
     await server.stop()
+
+
+def _reload_done(task: asyncio.Task[object]) -> None:
+    # A failed reload is already logged by the detector; retrieving the exception keeps asyncio quiet.
+    if not task.cancelled():
+        task.exception()
 
 
 def _fail(message: str) -> None:

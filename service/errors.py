@@ -76,3 +76,11 @@ class InferenceError(ServiceError):
     """The model failed on a batch; every request of that batch gets this."""
 
     code = "inference_failed"
+
+
+class ReloadFailed(ServiceError):
+    """A model reload could not load or warm the new model; the previous one keeps serving."""
+
+    http_status = 409
+    grpc_code = grpc.StatusCode.FAILED_PRECONDITION
+    code = "reload_failed"

@@ -13,13 +13,16 @@ import logging
 import time
 import uuid
 from collections.abc import AsyncIterator
+from pathlib import Path
 from typing import Any
 
 import grpc
 import numpy as np
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from service.auth import ApiKeyInterceptor
 from service.errors import BadInput, ServiceError, TooLarge
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
@@ -100,6 +103,25 @@ def detection_to_proto(
     )
 
 
+def parse_request(data: bytes | pb.DetectRequest) -> pb.DetectRequest:
+    """Wire bytes -> ``DetectRequest``; bytes that are no such message are the client's fault (INVALID_ARGUMENT).
+
+    The servicer is registered without a deserializer (:func:`add_servicer`): with grpc's own, corrupt
+    bytes end the call as ``UNKNOWN`` with a server-side traceback before any of our code runs.
+    """
+    if isinstance(data, pb.DetectRequest):
+        return data
+    try:
+        return pb.DetectRequest.FromString(data)
+    except DecodeError:
+        raise BadInput("the request is not a valid grasp.v1.DetectRequest message") from None
+
+
+async def _parsed(it: AsyncIterator[bytes | pb.DetectRequest]) -> AsyncIterator[pb.DetectRequest]:
+    async for raw in it:
+        yield parse_request(raw)
+
+
 def _request_id(context: grpc.aio.ServicerContext) -> str:
     for key, value in context.invocation_metadata() or ():
         if key == "x-request-id" and isinstance(value, str) and 0 < len(value) <= 128 and value.isprintable():
@@ -121,7 +143,7 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
         depth = image_from_proto(req.depth, "depth", s.max_image_pixels)
         opts = options_from_proto(req, s.default_top_k)
         det = await self.detector.detect(rgb, depth, opts, self.detector.deadline(context.time_remaining()))
-        card = self.detector.card
+        card = det.model or self.detector.card
         return detection_to_proto(det, card.name, card.version, req.sequence, skipped)
 
     def _observe(self, method: str, code: grpc.StatusCode, t0: float, rid: str, **extra: Any) -> None:
@@ -134,13 +156,13 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
         if exc.reason:
             self.metrics.rejected.labels(exc.reason).inc()
 
-    async def Detect(self, request: pb.DetectRequest, context: grpc.aio.ServicerContext) -> pb.DetectResponse:
+    async def Detect(self, request: bytes | pb.DetectRequest, context: grpc.aio.ServicerContext) -> pb.DetectResponse:
         t0 = time.perf_counter()
         rid = _request_id(context)
         code = grpc.StatusCode.OK
         try:
             context.set_trailing_metadata((("x-request-id", rid),))
-            return await self._run(request, context)
+            return await self._run(parse_request(request), context)
         except ServiceError as exc:
             code = exc.grpc_code
             self._reject(exc)
@@ -153,18 +175,22 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
             self._observe("Detect", code, t0, rid)
 
     async def StreamDetect(
-        self, request_iterator: AsyncIterator[pb.DetectRequest], context: grpc.aio.ServicerContext
+        self, request_iterator: AsyncIterator[bytes | pb.DetectRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.DetectResponse]:
         t_stream = time.perf_counter()
         rid = _request_id(context)
         code = grpc.StatusCode.OK
         frames = skipped_total = 0
-        it = request_iterator.__aiter__()
+        it = _parsed(request_iterator).__aiter__()
         try:
             first = await it.__anext__()
         except StopAsyncIteration:
             self._observe("StreamDetect", code, t_stream, rid, frames=0, skipped_frames=0)
             return
+        except ServiceError as exc:
+            self._reject(exc)
+            self._observe("StreamDetect", exc.grpc_code, t_stream, rid, frames=0, skipped_frames=0)
+            await context.abort(exc.grpc_code, exc.message)
         loop = asyncio.get_running_loop()
         # Ordered mode: up to stream_window frames are detected at once (they share batches);
         # the writer awaits their tasks in arrival order.
@@ -255,6 +281,18 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
             )
 
 
+def add_servicer(servicer: GraspDetectorServicer, server: grpc.aio.Server) -> None:
+    """As the generated ``add_GraspDetectorServicer_to_server``, but requests arrive as bytes (see
+    :func:`parse_request`)."""
+    out = pb.DetectResponse.SerializeToString
+    handlers = {
+        "Detect": grpc.unary_unary_rpc_method_handler(servicer.Detect, response_serializer=out),
+        "StreamDetect": grpc.stream_stream_rpc_method_handler(servicer.StreamDetect, response_serializer=out),
+    }
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+    server.add_registered_method_handlers(SERVICE_NAME, handlers)
+
+
 def create_grpc_server(settings: Settings, detector: Detector) -> tuple[grpc.aio.Server, health.aio.HealthServicer]:
     """A grpc.aio server with GraspDetector, health and reflection; not yet bound or started."""
     opts = [
@@ -262,8 +300,11 @@ def create_grpc_server(settings: Settings, detector: Detector) -> tuple[grpc.aio
         ("grpc.max_send_message_length", settings.grpc_max_message_bytes),
         ("grpc.so_reuseport", 0),
     ]
-    server = grpc.aio.server(options=opts)
-    pb_grpc.add_GraspDetectorServicer_to_server(GraspDetectorServicer(detector, settings), server)
+    interceptors = []
+    if settings.api_key is not None:
+        interceptors.append(ApiKeyInterceptor(settings.api_key.get_secret_value(), detector.metrics))
+    server = grpc.aio.server(options=opts, interceptors=interceptors)
+    add_servicer(GraspDetectorServicer(detector, settings), server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
@@ -274,3 +315,22 @@ async def set_serving(health_servicer: health.aio.HealthServicer, serving: bool)
     status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
     for name in ("", SERVICE_NAME):
         await health_servicer.set(name, status)
+
+
+def server_credentials(settings: Settings) -> grpc.ServerCredentials | None:
+    """TLS credentials from ``grpc_tls_cert`` / ``grpc_tls_key`` (and ``grpc_tls_client_ca`` for mTLS), or None.
+
+    Raises ``OSError`` naming the file that cannot be read.
+    """
+    if settings.grpc_tls_cert is None or settings.grpc_tls_key is None:
+        return None
+
+    def read(path: Path) -> bytes:
+        try:
+            return path.read_bytes()
+        except OSError as exc:
+            raise OSError(f"cannot read TLS file {path}: {exc.strerror or exc}") from None
+
+    pair = (read(settings.grpc_tls_key), read(settings.grpc_tls_cert))
+    ca = read(settings.grpc_tls_client_ca) if settings.grpc_tls_client_ca is not None else None
+    return grpc.ssl_server_credentials([pair], root_certificates=ca, require_client_auth=ca is not None)

@@ -21,8 +21,10 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.auth import ApiKeyMiddleware
 from service.demo import install_demo
 from service.errors import BadInput, BadRequest, ServiceError, TooLarge, UnsupportedMediaType
 from service.metrics import CONTENT_TYPE, Metrics
@@ -132,7 +134,9 @@ class AccessMiddleware:
         rid = headers.get(b"x-request-id", b"").decode("latin-1")
         if not rid or len(rid) > 128 or not rid.isprintable():
             rid = uuid.uuid4().hex
-        scope.setdefault("state", {})["request_id"] = rid
+        state = scope.setdefault("state", {})
+        state["request_id"] = rid
+        state["arrived"] = time.monotonic()  # the request deadline counts from here (see Detector.deadline)
         status = 500
         limit = self.max_body_bytes
 
@@ -310,6 +314,13 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
         code = {404: "not_found", 405: "method_not_allowed", 400: "bad_request"}.get(exc.status_code, "http_error")
         return error_response(exc.status_code, code, str(exc.detail), getattr(exc, "headers", None))
 
+    @app.exception_handler(ClientDisconnect)
+    async def _disconnected(request: Request, exc: ClientDisconnect) -> JSONResponse:
+        # The client went away mid-body: not a server fault (no 500, no traceback). Nobody reads this
+        # answer; 499 (nginx's "client closed request") marks it in the metrics and the access log.
+        metrics.rejected.labels("client_disconnected").inc()
+        return error_response(499, "client_disconnected", "the client closed the connection before the body ended")
+
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error")
@@ -346,9 +357,14 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
         },
     )
     async def grasp(request: Request) -> Response:
+        # Refuse before reading and parsing the body: under overload, parsing bodies only to refuse them
+        # would keep the event loop busy and delay every other connection.
+        detector.admit()
         rgb, depth, opts = await parse_grasp_request(request)
-        det = await detector.detect(rgb, depth, opts, detector.deadline())
-        return JSONResponse(detection_json(det, card))
+        det = await detector.detect(
+            rgb, depth, opts, detector.deadline(arrived=getattr(request.state, "arrived", None))
+        )
+        return JSONResponse(detection_json(det, det.model or detector.card))
 
     @app.get("/healthz", summary="Liveness")
     async def healthz() -> dict[str, str]:
@@ -365,7 +381,18 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
 
     @app.get("/v1/models", summary="The loaded model's card")
     async def models() -> dict[str, Any]:
-        return card.model_dump(mode="json")
+        return detector.card.model_dump(mode="json")
+
+    @app.post(
+        "/v1/models/reload",
+        summary="Load the configured model file again and swap it in atomically",
+        description="Takes no body: the file is the one the server was started with (no request names a path). "
+        "If the new model cannot be loaded or warmed up, the previous one keeps serving and the answer is 409.",
+        responses={409: {"model": ErrorBody}},
+    )
+    async def reload_model() -> dict[str, Any]:
+        new = await detector.reload()
+        return {"model": {"name": new.name, "version": new.version}, "reloads": detector.reloads}
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
@@ -376,5 +403,8 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
 
     app.openapi = openapi  # type: ignore[method-assign]
     install_demo(app)
+    if settings.api_key is not None:
+        # Added first, so it runs inside AccessMiddleware: refused calls are still logged and counted.
+        app.add_middleware(ApiKeyMiddleware, api_key=settings.api_key.get_secret_value(), metrics=metrics)
     app.add_middleware(AccessMiddleware, metrics=metrics, max_body_bytes=settings.max_body_bytes)
     return app

@@ -21,6 +21,7 @@ import contextlib
 import logging
 import math
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -32,7 +33,7 @@ import numpy.typing as npt
 from service.batcher import BatchResult, MicroBatcher
 from service.card import ModelCard
 from service.decode import decode_categories, decode_grasps
-from service.errors import BadInput, NotReady, TooLarge
+from service.errors import BadInput, DeadlineExceeded, NotReady, Overloaded, ReloadFailed, TooLarge
 from service.geometry import FloatArray, fold_angle, params_to_corners
 from service.metrics import Metrics
 from service.preprocess import (
@@ -47,7 +48,7 @@ from service.preprocess import (
     decode_rgb,
     preprocess,
 )
-from service.runtime import Outputs, Runtime
+from service.runtime import ModelLoadError, OnnxRuntime, Outputs, Runtime
 from service.settings import Settings
 
 log = logging.getLogger("service.pipeline")
@@ -100,6 +101,8 @@ class Detection:
     categories: list[tuple[str, float]]
     poses: list[Pose | None] | None
     timing_ms: dict[str, float] = field(default_factory=dict)
+    #: the card of the model that answered (after a reload it may differ from the detector's current one)
+    model: ModelCard | None = None
 
     @property
     def corners(self) -> FloatArray:
@@ -238,14 +241,22 @@ class Detector:
     background and :attr:`ready` turns true after it.
     """
 
-    def __init__(self, runtime: Runtime, settings: Settings, metrics: Metrics | None = None) -> None:
+    def __init__(
+        self,
+        runtime: Runtime,
+        settings: Settings,
+        metrics: Metrics | None = None,
+        loader: Callable[[], Runtime] | None = None,
+    ) -> None:
         self.runtime = runtime
-        self.card = runtime.card
         self.settings = settings
+        # Builds the model for a reload; by default the configured file, the only path ever read.
+        self._loader = loader or (lambda: OnnxRuntime(settings.model, settings))
+        self._reload_lock = asyncio.Lock()
+        self.reloads = 0
         self.metrics = metrics or Metrics()
-        self._pool = ThreadPoolExecutor(
-            max_workers=settings.cpu_threads(settings.preprocess_workers), thread_name_prefix="preprocess"
-        )
+        self._workers = settings.cpu_threads(settings.preprocess_workers)
+        self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="preprocess")
         self._upstream = 0
         self.batcher = MicroBatcher(
             runtime.predict,
@@ -258,6 +269,13 @@ class Detector:
         self._ready = asyncio.Event()
         self._draining = False
         self._warmup: asyncio.Task[None] | None = None
+        self._set_model_info()
+
+    @property
+    def card(self) -> ModelCard:
+        return self.runtime.card
+
+    def _set_model_info(self) -> None:
         self.metrics.model_info.info(
             {
                 "name": self.card.name,
@@ -267,6 +285,37 @@ class Detector:
                 "backbone": self.card.backbone,
             }
         )
+
+    async def reload(self) -> ModelCard:
+        """Load the configured model again, warm it, then swap it in; on any failure keep serving the old one.
+
+        The swap is one assignment: a request uses the runtime it started with
+        from preprocessing to ranking, and a batch only holds requests of one
+        runtime (:class:`MicroBatcher`), so no request sees half of each model.
+        Raises :class:`ReloadFailed` (the old model still serves).
+        """
+        async with self._reload_lock:
+            loop = asyncio.get_running_loop()
+            try:
+                new = await loop.run_in_executor(None, self._loader)
+                s = new.spec
+                for n in sorted({1, self.settings.max_batch_size}):
+                    x = np.zeros((n, s.channels, s.input_size, s.input_size), np.float32)
+                    await loop.run_in_executor(None, new.predict, x)
+            except ModelLoadError as exc:
+                log.error("reload failed, still serving %s %s: %s", self.card.name, self.card.version, exc)
+                raise ReloadFailed(f"reload failed, still serving the previous model: {exc}") from None
+            except Exception as exc:
+                log.exception("reload failed while warming up the new model")
+                raise ReloadFailed(
+                    f"reload failed, still serving the previous model: warm-up raised {type(exc).__name__}"
+                ) from None
+            old = self.card
+            self.runtime = new
+            self.reloads += 1
+            self._set_model_info()
+            log.info("reloaded: %s %s -> %s %s", old.name, old.version, new.card.name, new.card.version)
+            return new.card
 
     @property
     def ready(self) -> bool:
@@ -302,30 +351,55 @@ class Detector:
         await self.batcher.close()
         self._pool.shutdown(wait=False, cancel_futures=True)
 
-    def deadline(self, client_remaining_s: float | None = None) -> float:
-        """Absolute deadline (``time.monotonic()``) for a request arriving now."""
-        budget = self.settings.request_timeout_ms / 1000.0
+    def deadline(self, client_remaining_s: float | None = None, arrived: float | None = None) -> float:
+        """Absolute deadline (``time.monotonic()``) for a request that arrived at ``arrived`` (default: now).
+
+        HTTP passes the time its first byte was seen, so reading a slow body counts against the deadline.
+        """
+        now = time.monotonic()
+        start = now if arrived is None else min(arrived, now)
+        deadline = start + self.settings.request_timeout_ms / 1000.0
         if client_remaining_s is not None:
-            budget = min(budget, client_remaining_s)
-        return time.monotonic() + budget
+            deadline = min(deadline, now + client_remaining_s)
+        return deadline
+
+    @property
+    def waiting(self) -> int:
+        """Requests admitted and not yet being worked on: waiting for a decode thread or for inference."""
+        return max(0, self._upstream - self._workers) + self.batcher.depth
+
+    def admit(self) -> None:
+        """Raise :class:`Overloaded` when ``max_queue`` requests are already waiting.
+
+        ``max_queue`` bounds all waiting work, not only the inference queue: without this, the decode pool's
+        own (unbounded) queue grows under overload and requests time out after waiting instead of being
+        refused. The HTTP handler calls it before reading the body too, so that a refusal costs no parsing.
+        """
+        if self._draining:
+            raise NotReady("the server is shutting down")
+        if self.waiting >= self.settings.max_queue:
+            raise Overloaded(f"server is at capacity ({self.settings.max_queue} requests waiting); retry later")
 
     def check_top_k(self, top_k: int) -> int:
         if not 1 <= top_k <= self.settings.max_top_k:
             raise BadInput(f"top_k must be between 1 and {self.settings.max_top_k}, got {top_k}")
         return top_k
 
-    def _prepare(self, rgb: ImageIn, depth: ImageIn, opts: Options, deadline: float) -> _Prepared:
+    def _prepare(self, rgb: ImageIn, depth: ImageIn, opts: Options, deadline: float, rt: Runtime) -> _Prepared:
         # Runs on a pool thread.
+        if time.monotonic() >= deadline:
+            # Waited too long for a decode thread: decoding now would only spend CPU that fresh requests need.
+            raise DeadlineExceeded("the request deadline passed before decoding")
         t0 = time.perf_counter()
         rgb_a, depth_a = decode_images(rgb, depth, opts.depth_scale, self.settings.max_image_pixels)
         t1 = time.perf_counter()
-        tensor, box = preprocess(rgb_a, depth_a, self.runtime.spec)
+        tensor, box = preprocess(rgb_a, depth_a, rt.spec)
         t2 = time.perf_counter()
         prep = _Prepared(tensor, box, depth_a, t1 - t0, t2 - t1)
         # Alone in the pipeline (no other request decoding, none queued): nothing to batch with, so
         # run the model here rather than hand over to the batcher's thread and back.
         if self._upstream <= 1:
-            prep.result = self.batcher.try_inline(tensor, deadline)
+            prep.result = self.batcher.try_inline(tensor, deadline, rt.predict)
         return prep
 
     async def detect(self, rgb: ImageIn, depth: ImageIn, opts: Options, deadline: float) -> Detection:
@@ -335,6 +409,7 @@ class Detector:
         if not self._ready.is_set():
             raise NotReady("the model is still warming up")
         self.check_top_k(opts.top_k)
+        self.admit()
         self.metrics.inflight.inc()
         try:
             return await self._detect(rgb, depth, opts, deadline)
@@ -343,16 +418,17 @@ class Detector:
 
     async def _detect(self, rgb: ImageIn, depth: ImageIn, opts: Options, deadline: float) -> Detection:
         t_start = time.perf_counter()
+        rt = self.runtime  # this request's model from start to end, whatever a reload does meanwhile
         self._upstream += 1
         try:
             prep = await asyncio.get_running_loop().run_in_executor(
-                self._pool, self._prepare, rgb, depth, opts, deadline
+                self._pool, self._prepare, rgb, depth, opts, deadline, rt
             )
         finally:
             self._upstream -= 1
-        res = prep.result or await self.batcher.submit(prep.tensor, deadline)
+        res = prep.result or await self.batcher.submit(prep.tensor, deadline, rt.predict)
         t_post = time.perf_counter()
-        params, scores, cats = rank(res.outputs, prep.box, self.card, opts.top_k)
+        params, scores, cats = rank(res.outputs, prep.box, rt.card, opts.top_k)
         poses = grasp_poses(params, prep.depth, opts.camera, opts.frame_id) if opts.camera else None
         t_end = time.perf_counter()
         timing_s = {
@@ -365,4 +441,4 @@ class Detector:
         self.metrics.observe_stages(timing_s)
         timing_ms = {k: round(v * 1000.0, 3) for k, v in timing_s.items()}
         timing_ms["total"] = round((t_end - t_start) * 1000.0, 3)
-        return Detection(params=params, scores=scores, categories=cats, poses=poses, timing_ms=timing_ms)
+        return Detection(params=params, scores=scores, categories=cats, poses=poses, timing_ms=timing_ms, model=rt.card)

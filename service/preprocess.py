@@ -264,7 +264,9 @@ def as_depth(arr: npt.NDArray[Any], depth_scale: float | None = None, max_pixels
         raise ImageDecodeError(f"depth: expected uint16 (mm) or float32 (m), got {arr.dtype}")
     if not np.isfinite(scale) or scale <= 0:
         raise ImageDecodeError(f"depth: depth_scale must be a positive number, got {depth_scale}")
-    d = arr.astype(np.float32) * np.float32(scale)
+    # Values past float32's range become inf and then 0 (invalid) in clean_depth: no warning needed for that.
+    with np.errstate(over="ignore", invalid="ignore"):
+        d = arr.astype(np.float32) * np.float32(scale)
     return clean_depth(d)
 
 

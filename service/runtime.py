@@ -23,6 +23,7 @@ import numpy.typing as npt
 import onnxruntime as ort
 
 from service.card import CardError, ModelCard, card_path_for, load_card
+from service.decode import decode_categories, decode_grasps
 from service.preprocess import PreprocessSpec
 from service.settings import Settings
 
@@ -78,6 +79,7 @@ class OnnxRuntime:
         if self.card.onnx.class_output:
             self._outputs["class_logits"] = self.card.onnx.class_output
         self._names = list(self._outputs.values())
+        self._self_test()
 
     def _check_io(self) -> None:
         inputs = {i.name: i for i in self.session.get_inputs()}
@@ -92,6 +94,25 @@ class OnnxRuntime:
         want = [self.spec.channels, self.spec.input_size, self.spec.input_size]
         if len(shape) != 4 or [d if isinstance(d, int) else None for d in shape[1:]] not in (want, [None] * 3):
             raise ModelLoadError(f"{self.path}: model input shape {shape} does not match the card's (N, {want})")
+
+    def _self_test(self) -> None:
+        """One batch of zeros through the model and the head decoder: a model whose outputs have the wrong
+        shape for its card fails here, at load, not as a 500 on every request."""
+        s = self.spec
+        try:
+            out = self.predict(np.zeros((2, s.channels, s.input_size, s.input_size), np.float32))
+        except Exception as exc:
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise ModelLoadError(f"model file {self.path} fails on a test batch: {first}") from None
+        try:
+            for role, arr in out.items():
+                if arr.shape[:1] != (2,):
+                    raise ValueError(f"output {role!r} has shape {arr.shape} for a batch of 2")
+            decode_grasps(self.card.head, out["grasp"][0], s.input_size, 1)
+            if "class_logits" in out:
+                decode_categories(out["class_logits"][0], self.card.categories)
+        except ValueError as exc:
+            raise ModelLoadError(f"{self.path}: outputs do not match the card ({self.card.head} head): {exc}") from None
 
     def predict(self, batch: npt.NDArray[np.float32]) -> Outputs:
         """``(N, C, S, S)`` float32 -> outputs by role (see module docstring)."""

@@ -22,7 +22,7 @@ import grpc
 import uvicorn
 from grpc_health.v1 import health
 
-from service.grpc_server import create_grpc_server, set_serving
+from service.grpc_server import create_grpc_server, server_credentials, set_serving
 from service.http_app import create_app
 from service.metrics import Metrics
 from service.pipeline import Detector
@@ -63,9 +63,17 @@ class GraspServer:
         s = self.settings
         await self.detector.start()
 
+        try:
+            creds = server_credentials(s)
+        except OSError as exc:
+            raise StartupError(str(exc)) from None
         grpc_server, self._health = create_grpc_server(s, self.detector)
         try:
-            self.grpc_port = grpc_server.add_insecure_port(f"{s.host}:{s.grpc_port}")
+            address = f"{s.host}:{s.grpc_port}"
+            if creds is None:
+                self.grpc_port = grpc_server.add_insecure_port(address)
+            else:
+                self.grpc_port = grpc_server.add_secure_port(address, creds)
         except RuntimeError as exc:
             raise StartupError(f"cannot bind gRPC to {s.host}:{s.grpc_port}: {exc}") from None
         self._grpc = grpc_server
@@ -86,6 +94,7 @@ class GraspServer:
             log_config=None,
             access_log=False,  # our own structured access line (service.http_app.AccessMiddleware)
             lifespan="off",
+            timeout_keep_alive=max(1, round(s.http_keep_alive_s)),
             timeout_graceful_shutdown=max(1, round(s.shutdown_grace_s)),
         )
         self._uvicorn = _Uvicorn(config)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 #: The bundled default model (``default.json`` beside it).
@@ -28,7 +28,11 @@ class Settings(BaseSettings):
     max_batch_delay_ms: float = Field(
         default=5.0, ge=0, description="longest wait for a batch to fill, counted from its oldest request"
     )
-    max_queue: int = Field(default=64, ge=1, description="requests waiting for inference; a full queue rejects at once")
+    max_queue: int = Field(
+        default=64,
+        ge=1,
+        description="requests waiting (for a decode thread or for inference); past it, new ones are refused at once",
+    )
     request_timeout_ms: float = Field(default=2000.0, gt=0, description="per-request deadline, from arrival")
     retry_after_s: int = Field(default=1, ge=0, description="Retry-After sent with 503")
 
@@ -53,8 +57,41 @@ class Settings(BaseSettings):
     max_top_k: int = Field(default=100, ge=1, description="largest top_k a request may ask for")
     default_top_k: int = Field(default=5, ge=1)
 
+    http_keep_alive_s: float = Field(
+        default=75.0,
+        gt=0,
+        description="idle HTTP keep-alive before the server closes a connection; longer than clients' own "
+        "(httpx 5 s, nginx 60 s), so that the client, not the server, closes idle ones: otherwise a request "
+        "sent as the server closes is lost in transit",
+    )
     shutdown_grace_s: float = Field(default=10.0, ge=0, description="time to finish in-flight work after SIGTERM")
     log_level: str = "info"
+
+    api_key: SecretStr | None = Field(
+        default=None,
+        description="when set, every HTTP and gRPC call but health checks must carry it "
+        "(Authorization: Bearer KEY, or x-api-key: KEY); compared in constant time",
+    )
+    grpc_tls_cert: Path | None = Field(default=None, description="PEM certificate chain: gRPC serves TLS with it")
+    grpc_tls_key: Path | None = Field(default=None, description="PEM private key of grpc_tls_cert")
+    grpc_tls_client_ca: Path | None = Field(
+        default=None, description="PEM CA bundle: when set, gRPC clients must present a certificate it signed (mTLS)"
+    )
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> Settings:
+        if (self.grpc_tls_cert is None) != (self.grpc_tls_key is None):
+            raise ValueError("grpc_tls_cert and grpc_tls_key must be set together")
+        if self.grpc_tls_client_ca is not None and self.grpc_tls_cert is None:
+            raise ValueError("grpc_tls_client_ca needs grpc_tls_cert and grpc_tls_key")
+        if self.api_key is not None:
+            key = self.api_key.get_secret_value()
+            if not key:
+                raise ValueError("api_key must not be empty (leave it unset to turn authentication off)")
+            # It travels in HTTP headers and gRPC metadata, which are ASCII.
+            if not (key.isascii() and key.isprintable() and " " not in key):
+                raise ValueError("api_key must be printable ASCII without spaces")
+        return self
 
     def cpu_threads(self, value: int) -> int:
         """``0`` -> the cores this process may use."""

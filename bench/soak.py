@@ -1,0 +1,378 @@
+"""Overload and soak runs against a real ``grasp-serve`` subprocess (README "Reliability").
+
+    python bench/soak.py soak --duration 600            # make soak: 10 min at ~70% of capacity
+    python bench/soak.py overload --duration 30         # open loop at ~2x capacity, then recovery
+
+Both first measure the server's capacity with a short closed-loop burst
+(``grasp-loadtest``'s own :func:`client.loadtest.run_load`), so the 2x and 70%
+figures adapt to the machine. Load comes from ``client/`` in this process; the
+server is a separate process whose resident memory, file descriptors and
+threads are sampled with psutil.
+
+Soak mix (shares of the target rate): HTTP multipart 40%, gRPC unary 30%,
+gRPC streams 30%; plus, every ``--chaos-interval`` seconds, one stream
+cancelled mid-flight and one HTTP client that sends half a request and
+disconnects. Printed and (``--json``) written: requests sent / answered /
+errors by status for each kind, the RSS slope (MiB per minute, least squares
+over the second half of the run), and fds and threads at start, peak and after.
+tests/test_overload.py and tests/test_soak.py run these with CI-sized numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import grpc
+import grpc.aio
+import httpx
+import numpy as np
+import psutil
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script: python bench/soak.py
+    sys.path.insert(0, str(REPO))
+
+from client.loadtest import LoadConfig, run_load  # noqa: E402
+from service.grpc_gen.grasp.v1 import grasp_pb2 as pb  # noqa: E402
+from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
+
+
+class Server:
+    """``grasp-serve`` on free ports; ``env`` sets ``GRASP_*`` settings."""
+
+    def __init__(self, model: Path | None, env: dict[str, str], nice: int = 5) -> None:
+        args = [sys.executable, "-m", "service.cli", "--http-port", "0", "--grpc-port", "0"]
+        if model is not None:
+            args += ["--model", str(model)]
+        self.proc = subprocess.Popen(
+            args,
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "GRASP_LOG_LEVEL": "warning", **env},
+            # Client and server share the cores: a server at a lower priority cannot starve the load generator,
+            # whose lag would otherwise count as the server's latency (open-loop latency runs from the schedule).
+            preexec_fn=(lambda: os.nice(nice)) if nice else None,
+        )
+        lines: queue.Queue[str] = queue.Queue()
+        self.stderr: list[str] = []
+        out, err = self.proc.stdout, self.proc.stderr
+        assert out is not None and err is not None
+        threading.Thread(target=lambda: [lines.put_nowait(ln) for ln in out], daemon=True).start()
+        threading.Thread(target=lambda: self.stderr.extend(err), daemon=True).start()
+        try:
+            line = lines.get(timeout=90)
+        except queue.Empty:
+            self.proc.kill()
+            raise RuntimeError("grasp-serve printed no ready line: " + "".join(self.stderr[-5:])) from None
+        m = re.search(r"http=[\d.]+:(\d+) grpc=[\d.]+:(\d+)", line)
+        if not m:
+            raise RuntimeError(line)
+        self.http = f"http://127.0.0.1:{m.group(1)}"
+        self.grpc = f"grpc://127.0.0.1:{m.group(2)}"
+        self.grpc_addr = f"127.0.0.1:{m.group(2)}"
+        deadline = time.monotonic() + 60
+        while httpx.get(self.http + "/readyz").status_code != 200:
+            if time.monotonic() > deadline:
+                raise RuntimeError("grasp-serve never became ready")
+            time.sleep(0.05)
+        self.ps = psutil.Process(self.proc.pid)
+
+    def sample(self) -> dict[str, float]:
+        return {
+            "rss_mib": self.ps.memory_info().rss / 2**20,
+            "fds": self.ps.num_fds(),
+            "threads": self.ps.num_threads(),
+        }
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(timeout=60)
+
+
+def _cfg(target: str, **kw: Any) -> LoadConfig:
+    return LoadConfig(target=target, quiet=True, warmup_s=kw.pop("warmup_s", 0.5), **kw)
+
+
+async def capacity(target: str, duration_s: float = 4.0, concurrency: int = 8) -> dict[str, Any]:
+    """Closed-loop burst: the answered requests per second is the capacity."""
+    return await run_load(_cfg(target, concurrency=concurrency, duration_s=duration_s, timeout_s=10.0))
+
+
+async def latency_probe(target: str, duration_s: float = 2.0) -> dict[str, Any]:
+    """One request at a time: the unloaded latency."""
+    return await run_load(_cfg(target, concurrency=1, duration_s=duration_s, warmup_s=0.2, timeout_s=10.0))
+
+
+# --------------------------------------------------------------------------- overload
+
+
+def server_quantile(http: str, q: float, methods: tuple[str, ...] = ("POST /v1/grasp",), ok: str = "200") -> float:
+    """Upper bucket bound (seconds) of the ``q`` quantile of the server's own request-duration histogram
+    (from the first byte seen to the last byte sent), for answers with status ``ok``."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    text = httpx.get(http + "/metrics", timeout=10).text
+    buckets: dict[float, float] = {}
+    for fam in text_string_to_metric_families(text):
+        if fam.name != "grasp_request_duration_seconds":
+            continue
+        for smp in fam.samples:
+            if smp.name.endswith("_bucket") and smp.labels["method"] in methods and smp.labels["status"] == ok:
+                le = float(smp.labels["le"])
+                buckets[le] = buckets.get(le, 0.0) + smp.value
+    if not buckets or buckets[float("inf")] == 0:
+        return float("nan")
+    total = buckets[float("inf")]
+    return next(le for le in sorted(buckets) if buckets[le] >= q * total)
+
+
+async def overload(server: Server, duration_s: float, factor: float, deadline_s: float) -> dict[str, Any]:
+    base = await latency_probe(server.http)
+    cap = await capacity(server.http)
+    rate = max(2.0, factor * cap["throughput_rps"])
+    # Client timeout past the server's own deadline: a request still unanswered then counts as hung ("timeout").
+    kw = {"duration_s": duration_s, "timeout_s": deadline_s + 3.0, "warmup_s": 0.0}
+    # HTTP at factor x capacity, and gRPC unary on top at a quarter of that: both protocols see the overload.
+    res, res_grpc = await asyncio.gather(
+        run_load(_cfg(server.http, concurrency=16, rate=rate, **kw)),
+        run_load(_cfg(server.grpc, concurrency=2, rate=rate / 4, **kw)),
+    )
+    t_end = time.perf_counter()
+    server_p99 = server_quantile(server.http, 0.99)
+    recovery: list[dict[str, Any]] = []
+    recovered_after = None
+    p50_base = base["latency_ms"]["p50"]
+    for _ in range(10):
+        probe = await latency_probe(server.http, duration_s=1.0)
+        recovery.append(probe)
+        if probe["errors"] == 0 and probe["latency_ms"]["p50"] <= 2.0 * p50_base + 10.0:
+            recovered_after = time.perf_counter() - t_end
+            break
+    return {
+        "capacity_rps": cap["throughput_rps"],
+        "rate_rps": rate,
+        "baseline_p50_ms": p50_base,
+        "load": res,
+        "load_grpc": res_grpc,
+        "server_p99_s": server_p99,
+        "recovered_after_s": recovered_after,
+        "recovery_p50_ms": [r["latency_ms"]["p50"] if r["latency_ms"] else None for r in recovery],
+    }
+
+
+# --------------------------------------------------------------------------- soak
+
+
+@dataclass
+class Chaos:
+    cancelled_streams: int = 0
+    disconnects: int = 0
+    errors: list[str] = field(default_factory=list)
+
+
+async def _cancel_a_stream(addr: str, req: pb.DetectRequest) -> None:
+    async with grpc.aio.insecure_channel(addr) as ch:
+        call = pb_grpc.GraspDetectorStub(ch).StreamDetect()
+        for i in range(3):
+            req.sequence = i
+            await call.write(req)
+        await call.read()  # one answer, then walk away with two in flight
+        call.cancel()
+
+
+async def _disconnect_mid_request(http: str, body: bytes, ctype: str) -> None:
+    host, port = http.removeprefix("http://").split(":")
+    _reader, writer = await asyncio.open_connection(host, int(port))
+    head = (
+        f"POST /v1/grasp HTTP/1.1\r\nHost: {host}\r\nContent-Type: {ctype}\r\nContent-Length: {len(body)}\r\n\r\n"
+    ).encode()
+    writer.write(head + body[: len(body) // 2])
+    await writer.drain()
+    await asyncio.sleep(0.05)
+    writer.close()
+    with contextlib.suppress(ConnectionError):
+        await writer.wait_closed()
+
+
+async def chaos(server: Server, duration_s: float, interval_s: float, out: Chaos) -> None:
+    from client.frames import synthetic_frame
+    from client.grpc_transport import build_request
+    from client.http_transport import DetectOptions, encode_body
+    from client.http_transport import build_request as http_request
+
+    frame = synthetic_frame(seed=7)
+    req = build_request(frame, DetectOptions(), "raw")
+    body, ctype = encode_body(http_request(frame, DetectOptions(), "multipart"))
+    end = time.perf_counter() + duration_s
+    while time.perf_counter() < end:
+        try:
+            await _cancel_a_stream(server.grpc_addr, req)
+            out.cancelled_streams += 1
+            await _disconnect_mid_request(server.http, body, ctype)
+            out.disconnects += 1
+        except Exception as exc:  # reported, and fails the soak
+            out.errors.append(repr(exc))
+        await asyncio.sleep(interval_s)
+
+
+async def soak(server: Server, duration_s: float, load: float, interval_s: float, chaos_interval_s: float) -> dict:
+    cap = await capacity(server.http)
+    rate = max(3.0, load * cap["throughput_rps"])
+    # Start counts after a warm-up at the soak's own mix: pools and arenas have grown to their working size.
+    await asyncio.gather(
+        run_load(_cfg(server.http, concurrency=4, duration_s=2.0, rate=0.4 * rate)),
+        run_load(_cfg(server.grpc, concurrency=2, duration_s=2.0, rate=0.3 * rate)),
+        run_load(_cfg(server.grpc, concurrency=2, duration_s=2.0, rate=0.3 * rate, stream=True)),
+    )
+    await asyncio.sleep(1.0)
+    start = server.sample()
+    samples: list[tuple[float, dict[str, float]]] = []
+    t0 = time.perf_counter()
+
+    async def sampler() -> None:
+        while True:
+            samples.append((time.perf_counter() - t0, server.sample()))
+            await asyncio.sleep(interval_s)
+
+    sampling = asyncio.create_task(sampler())
+    ch = Chaos()
+    kw = {"duration_s": duration_s, "warmup_s": 0.0, "timeout_s": 10.0}
+    results = await asyncio.gather(
+        run_load(_cfg(server.http, concurrency=4, rate=0.4 * rate, **kw)),
+        run_load(_cfg(server.grpc, concurrency=2, rate=0.3 * rate, **kw)),
+        run_load(_cfg(server.grpc, concurrency=2, rate=0.3 * rate, stream=True, **kw)),
+        chaos(server, duration_s, chaos_interval_s, ch),
+    )
+    sampling.cancel()
+    # Idle again: connections closed, pools idle. Counts must come back to where they started.
+    after = server.sample()
+    for _ in range(40):
+        if after["fds"] <= start["fds"] and after["threads"] <= start["threads"]:
+            break
+        await asyncio.sleep(0.25)
+        after = server.sample()
+    t = np.array([s[0] for s in samples])
+    rss = np.array([s[1]["rss_mib"] for s in samples])
+    half = t >= t[-1] / 2 if len(t) else t.astype(bool)
+    slope = float(np.polyfit(t[half], rss[half], 1)[0] * 60.0) if half.sum() >= 3 else float("nan")
+    # Peak of the second half over peak of the first: a leak keeps raising the peak; allocator noise
+    # (RSS swings of +-10 MiB as arenas are trimmed and refilled) does not.
+    growth = float(rss[half].max() - rss[~half].max()) if half.any() and (~half).any() else float("nan")
+    by_kind = {}
+    for name, r in zip(("http", "grpc_unary", "grpc_stream"), results[:3], strict=True):
+        by_kind[name] = {k: r[k] for k in ("sent", "answered", "errors", "by_status", "throughput_rps")}
+        by_kind[name]["p99_ms"] = (r["latency_ms"] or {}).get("p99")
+    return {
+        "capacity_rps": cap["throughput_rps"],
+        "rate_rps": rate,
+        "duration_s": duration_s,
+        "requests": by_kind,
+        "cancelled_streams": ch.cancelled_streams,
+        "disconnects": ch.disconnects,
+        "chaos_errors": ch.errors,
+        "rss_mib": {"start": start["rss_mib"], "end": after["rss_mib"], "max": float(rss.max()) if len(rss) else None},
+        "rss_slope_mib_per_min": slope,
+        "rss_peak_growth_second_half_mib": growth,
+        "fds": {"start": start["fds"], "max": max(s[1]["fds"] for s in samples), "after": after["fds"]},
+        "threads": {"start": start["threads"], "max": max(s[1]["threads"] for s in samples), "after": after["threads"]},
+        "samples": [{"t": round(a, 1), **b} for a, b in samples],
+    }
+
+
+def print_soak(r: dict[str, Any]) -> None:
+    print(
+        f"capacity {r['capacity_rps']:.1f} req/s (closed-loop burst); soak at {r['rate_rps']:.1f} req/s "
+        f"for {r['duration_s']:g} s"
+    )
+    for name, k in r["requests"].items():
+        print(
+            f"  {name:12s} sent {k['sent']:6d}  answered {k['answered']:6d}  errors {k['errors']:4d}  "
+            f"p99 {k['p99_ms'] or float('nan'):.1f} ms  {k['by_status']}"
+        )
+    print(
+        f"  cancelled streams {r['cancelled_streams']}, mid-request disconnects {r['disconnects']}, "
+        f"chaos errors {len(r['chaos_errors'])}"
+    )
+    m = r["rss_mib"]
+    print(
+        f"  RSS start {m['start']:.1f} MiB, max {m['max']:.1f}, end {m['end']:.1f}; "
+        f"slope over the second half {r['rss_slope_mib_per_min']:+.2f} MiB/min, "
+        f"peak growth first half -> second half {r['rss_peak_growth_second_half_mib']:+.1f} MiB"
+    )
+    print(
+        f"  fds start {r['fds']['start']} max {r['fds']['max']} after {r['fds']['after']}; "
+        f"threads start {r['threads']['start']} max {r['threads']['max']} after {r['threads']['after']}"
+    )
+
+
+def print_overload(r: dict[str, Any]) -> None:
+    load = r["load"]
+    lat = load["latency_ms"] or {}
+    print(
+        f"capacity {r['capacity_rps']:.1f} req/s; open loop at {r['rate_rps']:.1f} req/s for {load['duration_s']:g} s"
+    )
+    print(f"  HTTP  sent {load['sent']}  answered {load['answered']}  by status {load['by_status']}")
+    g = r["load_grpc"]
+    glat = g["latency_ms"] or {}
+    print(
+        f"  gRPC  sent {g['sent']}  answered {g['answered']}  by status {g['by_status']}  "
+        f"p99 {glat.get('p99', float('nan')):.1f} ms"
+    )
+    print(
+        f"  HTTP admitted latency (client, from schedule) p50 {lat.get('p50', float('nan')):.1f} ms  "
+        f"p99 {lat.get('p99', float('nan')):.1f} ms  max {lat.get('max', float('nan')):.1f} ms"
+    )
+    print(f"  HTTP admitted p99 as the server measured it (histogram bucket): <= {r['server_p99_s']} s")
+    print(
+        f"  unloaded p50 {r['baseline_p50_ms']:.1f} ms; back to normal {r['recovered_after_s']} s after the load "
+        f"(probe p50s {r['recovery_p50_ms']})"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("mode", choices=("soak", "overload"))
+    ap.add_argument("--model", type=Path, help="MODEL.onnx (default: the bundled model)")
+    ap.add_argument("--duration", type=float, default=600.0)
+    ap.add_argument("--load", type=float, default=None, help="fraction of capacity (soak 0.7, overload 2.0)")
+    ap.add_argument("--sample-interval", type=float, default=5.0)
+    ap.add_argument("--chaos-interval", type=float, default=2.0)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    env = {"GRASP_MAX_QUEUE": "32", "GRASP_REQUEST_TIMEOUT_MS": "2000"}
+    server = Server(args.model, env)
+    try:
+        if args.mode == "soak":
+            r = asyncio.run(soak(server, args.duration, args.load or 0.7, args.sample_interval, args.chaos_interval))
+            print_soak(r)
+        else:
+            r = asyncio.run(overload(server, args.duration, args.load or 2.0, 2.0))
+            print_overload(r)
+    finally:
+        rc = server.stop()
+    print(f"server exit status {rc}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(r, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
