@@ -1,0 +1,93 @@
+"""grasp-cv on the real Cornell images: folds test every image once, only Cornell is tested, tables are written."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from training.cv import PAPER, CVConfig, ModelKind, get_args_parser, main, markdown_table, merge_reports
+
+
+def test_model_kinds_parse_and_list_the_valid_ones() -> None:
+    assert ModelKind.parse("multigrasp", "efficientnet_lite0") == ModelKind("efficientnet_lite0", "multigrasp", False)
+    assert ModelKind.parse("alexnet/direct+cls", "efficientnet_lite0") == ModelKind("alexnet", "direct", True)
+    with pytest.raises(ValueError, match="direct, direct\\+cls, multigrasp"):
+        ModelKind.parse("yolo", "alexnet")
+    with pytest.raises(ValueError, match="valid backbones: alexnet, efficientnet_lite0"):
+        ModelKind.parse("vgg/direct", "alexnet")
+    with pytest.raises(ValueError, match="cached, finetune"):
+        CVConfig(mode="fast")
+
+
+def test_cached_cv_on_cornell_with_training_only_extra_data(cornell_root: Path, tmp_path: Path) -> None:
+    synth = tmp_path / "synth"
+    from training.data.synthetic import generate
+
+    generate(synth, n=3, seed=1, progress=False)
+    out = tmp_path / "cv"
+    args = get_args_parser().parse_args(
+        ["--data", f"cornell:{cornell_root}", "--extra", f"cornell:{synth}", "--models", "direct+cls", "multigrasp",
+         "--split", "image", "object", "--folds", "5", "--views", "1", "--extra-views", "1", "--epochs", "2",
+         "--input-size", "64", "--grid", "2", "--head-channels", "16", "--head-fc", "32", "--out", str(out),
+         "--no-progress"]
+    )  # fmt: skip
+    report = main(args)
+    saved = json.loads((out / "cv.json").read_text())
+    assert saved["test_images"] == 68 and saved["extra_train_images"] == 3
+    for name in ("efficientnet_lite0/direct+cls", "efficientnet_lite0/multigrasp"):
+        r = saved["results"][name]
+        assert r["ms_per_image"] > 0
+        for split in ("image", "object"):
+            folds = r[split]["folds"]
+            assert len(folds) == 5
+            # Every Cornell image is tested exactly once; the synthetic images only ever train.
+            assert sum(f["test_images"] for f in folds) == 68
+            assert all(f["train_images"] + f["test_images"] == 68 + 3 for f in folds)
+            acc = r[split]["grasp_accuracy"]
+            assert 0.0 <= acc <= 1.0
+            assert acc == pytest.approx(sum(f["correct"] for f in folds) / 68)
+    cls = saved["results"]["efficientnet_lite0/direct+cls"]["image"]["class_accuracy"]
+    assert cls is not None and 0.0 <= cls <= 1.0
+    assert saved["results"]["efficientnet_lite0/multigrasp"]["image"]["class_accuracy"] is None
+    table = (out / "cv.md").read_text()
+    assert table == markdown_table(report)
+    assert "| MultiGrasp (efficientnet_lite0) |" in table and f"{100 * PAPER['multigrasp']['image']:.1f}%" in table
+    # Splits run separately merge into the same table.
+    halves = []
+    for split in ("image", "object"):
+        half = json.loads(json.dumps(saved))
+        for r in half["results"].values():
+            r.pop("object" if split == "image" else "image")
+        halves.append(half)
+    assert markdown_table(merge_reports(halves)) == table
+
+
+def test_object_split_keeps_objects_together(cornell_root: Path) -> None:
+    from training.data.sources import parse_source
+    from training.data.splits import kfold
+
+    records = parse_source(f"cornell:{cornell_root}")
+    for train, test in kfold(records, 5, "object", 0):
+        assert not {records[i].object_id for i in train} & {records[i].object_id for i in test}
+
+
+def test_feature_cache_round_trip_and_selection(tmp_path: Path) -> None:
+    import numpy as np
+    import torch
+
+    from training.features import FeatureCache
+
+    c = FeatureCache(
+        torch.randn(6, 4, 2, 2).half(),
+        [np.full((i % 3, 4, 2), float(i)) for i in range(6)],
+        torch.tensor([0, 1, -1, 0, 1, -1]),
+        np.arange(6) % 3,
+    )
+    c.save(tmp_path / "f.pt")
+    d = FeatureCache.load(tmp_path / "f.pt")
+    assert torch.equal(c.feats, d.feats) and torch.equal(c.labels, d.labels)
+    assert all(np.array_equal(a, b) for a, b in zip(c.corners, d.corners, strict=True))
+    s = d.select([1])
+    assert s.owner.tolist() == [1, 1] and [float(x[0, 0, 0]) for x in s.corners] == [1.0, 4.0]

@@ -1,0 +1,164 @@
+"""grasp-train on real (synthetic-generated) files: the loss falls, 4 images are overfit, checkpoints resume exactly."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from training.data.augment import AugmentConfig
+from training.data.cornell import find_cornell
+from training.data.records import GraspRecord
+from training.data.synthetic import generate
+from training.features import cache_features, feature_batches
+from training.losses import LossWeights
+from training.models import ModelConfig, build_head, build_model, load_checkpoint, read_checkpoint
+from training.train import (
+    GraspViews,
+    TrainConfig,
+    evaluate,
+    fit,
+    freeze,
+    get_args_parser,
+    load_samples,
+    main,
+    make_optimizer,
+    train_one_epoch,
+)
+
+
+@pytest.fixture(scope="module")
+def synth4(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("synth4")
+    generate(root, n=4, seed=0, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def records4(synth4: Path) -> list[GraspRecord]:
+    recs = find_cornell(synth4, source="synthetic")
+    assert len(recs) == 4
+    return recs
+
+
+def tiny_alexnet(head: str = "direct", size: int = 64) -> ModelConfig:
+    return ModelConfig(
+        backbone="alexnet", head=head, input_size=size, alexnet_width=0.25, fc_sizes=[64, 64], pretrained=False
+    )
+
+
+def test_short_run_lowers_the_loss_and_writes_its_files(records4: list[GraspRecord], tmp_path: Path) -> None:
+    cfg = TrainConfig(
+        out=str(tmp_path), epochs=4, batch_size=4, lr=2e-3, optimizer="adamw", views=8, progress=False, plot=True
+    )
+    last = fit(tiny_alexnet(), cfg, records4, records4[:2], [])
+    history = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [h["epoch"] for h in history] == [1, 2, 3, 4]
+    assert history[-1]["train_loss"] < history[0]["train_loss"]
+    assert last["epoch"] == 4 and 0.0 <= last["val_grasp_accuracy"] <= 1.0
+    assert history[0]["train_images_per_s"] > 0
+    for name in ("last.pt", "best.pt", "curves.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    ck = read_checkpoint(tmp_path / "last.pt")
+    assert ck["epoch"] == 4 and ck["preprocess"]["input_size"] == 64
+    assert set(ck) >= {"model", "config", "preprocess", "categories", "epoch", "optimizer", "metrics", "data"}
+
+
+def test_overfits_four_images_to_a_perfect_score(records4: list[GraspRecord]) -> None:
+    # Frozen pretrained backbone, MultiGrasp head trained on cached features of the test-time views.
+    torch.manual_seed(0)
+    mcfg = ModelConfig(head="multigrasp", input_size=96, grid=3, head_channels=32, dropout=0.0)
+    model = build_model(mcfg)
+    freeze(model.backbone)
+    views = GraspViews(load_samples(records4), mcfg.preprocess_spec(), [], train=False)
+    cache = cache_features(model.backbone, views)
+    head = build_head(mcfg, int(cache.feats.shape[1]), int(cache.feats.shape[2]))
+    opt = make_optimizer(head.parameters(), TrainConfig(lr=3e-3, optimizer="adamw", weight_decay=0.0))
+    gen = torch.Generator().manual_seed(0)
+    first = None
+    for epoch in range(120):
+        m = train_one_epoch(
+            head, feature_batches(cache, 4, True, gen), opt, "multigrasp", 96, LossWeights(), gen, epoch
+        )
+        first = first or m["train_loss"]
+    ev = evaluate(head, feature_batches(cache, 4, False), "multigrasp", 96, [])
+    assert ev["images"] == 4
+    assert ev["correct"] == [True] * 4, ev
+    assert m["train_loss"] < 0.2 * first
+
+
+def test_resume_continues_at_the_next_epoch_with_the_same_optimizer_state(synth4: Path, tmp_path: Path) -> None:
+    common = [
+        "--data", f"cornell:{synth4}", "--val-data", f"cornell:{synth4}", "--backbone", "alexnet",
+        "--alexnet-width", "0.25", "--fc-sizes", "32", "32", "--input-size", "64", "--batch-size", "4",
+        "--optimizer", "adamw", "--lr", "1e-3", "--schedule", "constant", "--views", "2", "--no-progress", "--no-plot",
+    ]  # fmt: skip
+    # A constant learning rate: a cosine schedule over --epochs 1 would be a different run from one over 2.
+    parser = get_args_parser()
+    main(parser.parse_args([*common, "--epochs", "2", "--out", str(tmp_path / "straight")]))
+    main(parser.parse_args([*common, "--epochs", "1", "--out", str(tmp_path / "resumed")]))
+    one = read_checkpoint(tmp_path / "resumed" / "last.pt")
+    assert one["epoch"] == 1
+    main(
+        parser.parse_args(
+            [
+                *common,
+                "--epochs",
+                "2",
+                "--out",
+                str(tmp_path / "resumed"),
+                "--resume",
+                str(tmp_path / "resumed" / "last.pt"),
+            ]
+        )
+    )
+    a = read_checkpoint(tmp_path / "straight" / "last.pt")
+    b = read_checkpoint(tmp_path / "resumed" / "last.pt")
+    assert b["epoch"] == 2
+    history = [json.loads(line)["epoch"] for line in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
+    assert history == [1, 2]
+    # The resumed run saw the optimizer state of epoch 1: AdamW's step count and moments continue.
+    steps = {int(s["step"]) for s in b["optimizer"]["state"].values()}
+    steps_one = {int(s["step"]) for s in one["optimizer"]["state"].values()}
+    assert steps == {2 * next(iter(steps_one))}
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-5, atol=1e-6)
+    for k, st in a["optimizer"]["state"].items():
+        torch.testing.assert_close(st["exp_avg"], b["optimizer"]["state"][k]["exp_avg"], rtol=1e-5, atol=1e-7)
+    model, _ = load_checkpoint(tmp_path / "resumed" / "best.pt")
+    assert not model.training
+
+
+def test_non_finite_loss_stops_with_a_clear_message(synth4: Path, tmp_path: Path) -> None:
+    args = get_args_parser().parse_args(
+        ["--data", f"cornell:{synth4}", "--val-data", f"cornell:{synth4}", "--backbone", "alexnet",
+         "--alexnet-width", "0.25", "--fc-sizes", "32", "32", "--input-size", "64", "--batch-size", "2",
+         "--optimizer", "sgd", "--lr", "1e12", "--views", "4", "--epochs", "1", "--out", str(tmp_path),
+         "--no-progress", "--no-plot"]
+    )  # fmt: skip
+    with pytest.raises(SystemExit, match=r"training stopped: the loss is (nan|inf)"):
+        main(args)
+
+
+def test_wrong_choices_list_the_valid_ones() -> None:
+    with pytest.raises(ValueError, match="sgd, adamw"):
+        TrainConfig(optimizer="lbfgs")
+    with pytest.raises(SystemExit):
+        get_args_parser().parse_args(["--data", "x", "--head", "yolo"])
+
+
+def test_training_views_are_drawn_per_epoch_and_view(records4: list[GraspRecord]) -> None:
+    spec = tiny_alexnet().preprocess_spec()
+    samples = load_samples(records4[:1])
+    train = GraspViews(samples, spec, [], True, views=2, seed=0, augment_cfg=AugmentConfig())
+    test = GraspViews(samples, spec, [], False)
+    img_a, corners_a, _ = train.view(0)
+    img_b, _, _ = train.view(1)
+    img_t, corners_t, _ = test.view(0)
+    assert img_a.shape == img_t.shape == (64, 64, 3)
+    assert not np.array_equal(img_a, img_b) and not np.allclose(corners_a.mean(1)[0], corners_t.mean(1)[0])
+    train.epoch = 1
+    assert not np.array_equal(train.view(0)[0], img_a)  # a new epoch draws new views
