@@ -262,7 +262,9 @@ class Detector:
             runtime.predict,
             max_batch_size=settings.max_batch_size,
             max_batch_delay_s=settings.max_batch_delay_ms / 1000.0,
-            max_queue=settings.max_queue,
+            # admit() lets in at most max_queue waiting plus one per decode thread, so every admitted request
+            # fits here: an admitted request is never refused later. The bound stays as a backstop.
+            max_queue=settings.max_queue + self._workers,
             metrics=self.metrics,
             upstream=lambda: self._upstream,
         )

@@ -52,8 +52,10 @@ def test_twice_capacity_every_request_answered_and_latency_bounded(tmp_path: Pat
     # Overloaded for real (otherwise the test proves nothing), and still serving.
     assert http["by_status"].get("503", 0) + grpc_["by_status"].get("RESOURCE_EXHAUSTED", 0) > 0
     assert http["answered"] > 0 and grpc_["answered"] > 0
-    # The server's own view of admitted latency: the deadline bounds it (next histogram bucket above it).
-    assert r["server_p99_s"] <= 2.5, r["server_p99_s"]
+    # The server's own view of admitted latency: the deadline bounds it. A request that passed its last
+    # deadline check still decodes and joins one batch, so allow one histogram bucket past the deadline's own
+    # (2.5 s -> 5 s) for a starved CPU; a queue growing with the overload would reach the 30 s of the run.
+    assert r["server_p99_s"] <= 2 * DEADLINE_S + 1.0, r["server_p99_s"]
     # The client's view (from each request's scheduled time) adds the load generator's own lag on a shared
     # CPU (load average ~10 on 2 cores while measured): its tail is reported, not bounded; its median is.
     # A request that hung would show as "timeout" above.

@@ -1,4 +1,4 @@
-"""The CI soak: 60 s at about 70% of capacity with HTTP, gRPC unary and streams, cancelled streams and clients that
+"""The CI soak: 60 s at about 50% of capacity with HTTP, gRPC unary and streams, cancelled streams and clients that
 disconnect mid-request (``make soak`` runs the same for 10 min). No errors; fds and threads back to their start
 counts; resident memory does not keep growing."""
 
@@ -12,13 +12,17 @@ from pathlib import Path
 from tests.test_overload import load_soak
 
 DURATION_S = float(os.environ.get("SOAK_DURATION_S", "60"))
+# `make soak` runs 10 min at 70% of the measured capacity. The CI minute runs at 50%: capacity is measured by a
+# short burst on the same two cores as the load generator, and a burst measured high would turn "no errors"
+# into a test of the measurement instead of the server.
+LOAD_FRACTION = float(os.environ.get("SOAK_LOAD_FRACTION", "0.5"))
 
 
 def test_soak_no_errors_no_leaks(tmp_path: Path) -> None:
     soak = load_soak()
     server = soak.Server(None, {"GRASP_MAX_QUEUE": "32", "GRASP_REQUEST_TIMEOUT_MS": "2000"})
     try:
-        r = asyncio.run(soak.soak(server, DURATION_S, 0.7, 2.0, 2.0))
+        r = asyncio.run(soak.soak(server, DURATION_S, LOAD_FRACTION, 2.0, 2.0))
         soak.print_soak(r)
         (tmp_path / "soak.json").write_text(json.dumps(r, indent=2))
     finally:

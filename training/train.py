@@ -34,13 +34,15 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
-from torch.utils.data import DataLoader, Dataset
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from service.decode import HEADS, decode_categories, decode_grasps
 from service.geometry import corners_to_params, is_correct
 from service.preprocess import PreprocessSpec, normalize
 from training.data.augment import AugmentConfig, augment, test_view
 from training.data.records import GraspRecord, Sample, load_sample
+from training.distributed import DEBUG_DIR_ENV, World, current, main_first, process_group, state_checksum
 from training.losses import LossWeights, grasp_loss
 from training.models import BACKBONES, GraspNet, ModelConfig, build_model, read_checkpoint, save_checkpoint
 
@@ -196,7 +198,10 @@ def split_records(
 # --------------------------------------------------------------------------- one epoch, evaluation
 
 
-def check_finite(loss: torch.Tensor, where: str) -> None:
+def check_finite(loss: torch.Tensor, where: str, world: World | None = None) -> None:
+    """Raise :class:`NonFiniteLossError` on a NaN or inf loss; with ``world``, on any rank's (every rank raises)."""
+    if world is not None:
+        loss = world.mean(loss)
     if not torch.isfinite(loss):
         raise NonFiniteLossError(
             f"training stopped: the loss is {float(loss.detach())} at {where}. "
@@ -216,11 +221,13 @@ def train_one_epoch(
     scheduler: Any = None,
     progress: Any = None,
     frozen: nn.Module | None = None,
+    world: World | None = None,
 ) -> dict[str, float]:
     """One pass over ``batches`` with ``module`` (a whole model, or a head on cached features).
 
     ``frozen`` (a frozen backbone) stays in eval mode, so its BatchNorm statistics stay ImageNet's.
-    Returns the mean of every loss term and the throughput in images per second.
+    ``world`` (data-parallel training) checks every step's loss on all ranks at once.
+    Returns this process's mean of every loss term and its throughput in images per second.
     """
     module.train()
     if frozen is not None:
@@ -230,7 +237,7 @@ def train_one_epoch(
     for step, b in enumerate(batches):
         out = module(b.x)
         loss, parts = grasp_loss(head, out, b.gt, b.count, b.labels, input_size, weights, generator)
-        check_finite(loss, f"epoch {epoch}, step {step}")
+        check_finite(loss, f"epoch {epoch}, step {step}", world)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -307,8 +314,9 @@ def make_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig, steps_per
     )
 
 
-def set_threads(threads: int) -> None:
-    torch.set_num_threads(threads if threads > 0 else max(1, os.cpu_count() or 1))
+def set_threads(threads: int, world: World | None = None) -> None:
+    """``threads`` torch threads, or (0) every core, shared among this machine's ranks."""
+    torch.set_num_threads((world or World()).threads(threads))
 
 
 def freeze(module: nn.Module) -> None:
@@ -383,8 +391,14 @@ def fit(
     resume: dict[str, Any] | None = None,
     command: str = "",
 ) -> dict[str, Any]:
-    """Train, validating each epoch; write metrics, checkpoints, curves to ``cfg.out``; return the last metrics."""
-    set_threads(cfg.threads)
+    """Train, validating each epoch; write metrics, checkpoints, curves to ``cfg.out``; return the last metrics.
+
+    Inside a process group (``torchrun``, :mod:`training.distributed`) every rank trains the model wrapped in
+    ``DistributedDataParallel`` on its own shard of the views; rank 0 alone validates and writes the files, and
+    broadcasts the epoch's metrics (with the best-checkpoint decision) to the others.
+    """
+    world = current()
+    set_threads(cfg.threads, world)
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -392,11 +406,20 @@ def fit(
     model = build_model(model_cfg)
     if cfg.freeze_backbone:
         freeze(model.backbone)
+    progress = cfg.progress and world.is_main
     train_ds = GraspViews(
-        load_samples(train_records, cfg.progress), spec, categories, True, cfg.views, cfg.seed, cfg.augment
+        load_samples(train_records, progress), spec, categories, True, cfg.views, cfg.seed, cfg.augment
     )
-    val_ds = GraspViews(load_samples(val_records, cfg.progress), spec, categories, False)
-    steps = math.ceil(len(train_ds) / cfg.batch_size)
+    val_ds = GraspViews(load_samples(val_records, progress), spec, categories, False)
+    sampler: DistributedSampler[int] | None = None
+    shard = len(train_ds)
+    if world.enabled:
+        # Padded (drop_last=False) so that every view is drawn; each rank gets ceil(len / world_size) of them.
+        sampler = DistributedSampler(
+            train_ds, num_replicas=world.world_size, rank=world.rank, shuffle=True, seed=cfg.seed, drop_last=False
+        )
+        shard = len(sampler)
+    steps = math.ceil(shard / cfg.batch_size)
     optimizer = make_optimizer(model.parameters(), cfg)
     scheduler = make_scheduler(optimizer, cfg, steps)
     start, best = 1, -1.0
@@ -419,32 +442,43 @@ def fit(
     metrics_path = out / "metrics.jsonl"
     history = [h for h in read_history(metrics_path) if h["epoch"] < start]
     metrics: dict[str, Any] = {}
+    # DDP averages the gradients over the ranks in backward; its constructor copies rank 0's weights to all.
+    # Frozen parameters are not DDP's (requires_grad False) and every other one gets a gradient (the losses
+    # multiply unused outputs by 0), so find_unused_parameters is not needed.
+    net: nn.Module = DistributedDataParallel(model) if world.enabled else model
+    debug_dir = os.environ.get(DEBUG_DIR_ENV)
     from tqdm import tqdm
 
     for epoch in range(start, cfg.epochs + 1):
-        # Every random draw of an epoch comes from (seed, epoch): a resumed run repeats an uninterrupted one.
-        torch.manual_seed(cfg.seed * 100003 + epoch)
-        gen.manual_seed(cfg.seed * 100003 + epoch)
+        # Every random draw of an epoch comes from (seed, epoch) (and the rank, for dropout and the loss's
+        # picks): a resumed run repeats an uninterrupted one.
+        torch.manual_seed(cfg.seed * 100003 + epoch + 1_000_003 * world.rank)
+        gen.manual_seed(cfg.seed * 100003 + epoch + 1_000_003 * world.rank)
         train_ds.epoch = epoch
+        order: list[int] | None = None
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+            order = list(sampler)  # this rank's shard of the epoch, in the order it is drawn
         loader = DataLoader(
             train_ds,
             batch_size=cfg.batch_size,
-            shuffle=True,
+            shuffle=order is None,
+            sampler=order,
             collate_fn=collate,
             num_workers=cfg.workers,
             generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch),
-            drop_last=len(train_ds) > cfg.batch_size,
+            drop_last=shard > cfg.batch_size,
         )
         t0 = time.perf_counter()
         with tqdm(
-            total=len(loader) * cfg.batch_size if loader.drop_last else len(train_ds),
+            total=len(loader) * cfg.batch_size if loader.drop_last else shard,
             desc=f"epoch {epoch}/{cfg.epochs}",
             unit="img",
-            disable=not cfg.progress,
+            disable=not progress,
             leave=False,
         ) as bar:
-            metrics = train_one_epoch(
-                model,
+            local = train_one_epoch(
+                net,
                 loader,
                 optimizer,
                 model_cfg.head,
@@ -455,37 +489,77 @@ def fit(
                 scheduler,
                 bar,
                 frozen=model.backbone if cfg.freeze_backbone else None,
+                world=world if world.enabled else None,
             )
+        # The logged loss terms are the means over all ranks' images; the throughput is the sum of the ranks'.
+        metrics = world.mean_metrics(local, summed=("train_images_per_s",))
+        if debug_dir:
+            write_debug(Path(debug_dir), world, epoch, model, order, local)
         metrics["epoch"] = epoch
         metrics["lr"] = optimizer.param_groups[0]["lr"]
-        if len(val_ds):
-            val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, collate_fn=collate, num_workers=0)
-            ev = evaluate(model, val_loader, model_cfg.head, model_cfg.input_size, categories)
-            metrics["val_grasp_accuracy"] = ev["grasp_accuracy"]
-            metrics["val_class_accuracy"] = ev["class_accuracy"]
-            metrics["val_images"] = ev["images"]
-        score = metrics.get("val_grasp_accuracy", -metrics["train_loss"])
-        is_best = score > best
-        best = max(best, score)
-        metrics["best_val_grasp_accuracy"] = best
-        metrics["seconds"] = time.perf_counter() - t0
-        with metrics_path.open("a") as f:
-            f.write(json.dumps(metrics) + "\n")
-        history.append(metrics)
-        ckpt = make_checkpoint(model, optimizer, scheduler, epoch, metrics, categories, spec, data, cfg)
-        save_checkpoint(out / "last.pt", ckpt)
-        if is_best:
-            save_checkpoint(out / "best.pt", ckpt)
-        if cfg.progress:
+        if world.is_main:
+            metrics = finish_epoch(
+                model, val_ds, metrics, best, cfg, model_cfg, categories, spec, data, optimizer, scheduler, t0
+            )
+            history.append(metrics)
+        # Rank 0's metrics (validation, best so far), sent once its files are written: no rank runs ahead of it.
+        metrics = world.broadcast(metrics)
+        best = metrics["best_val_grasp_accuracy"]
+        if progress:
             val = metrics.get("val_grasp_accuracy")
             print(
                 f"epoch {epoch}: loss {metrics['train_loss']:.4f}, {metrics['train_images_per_s']:.1f} img/s"
                 + (f", val grasp accuracy {val:.3f}" if val is not None else ""),
                 file=sys.stderr,
             )
-    if cfg.plot and history:
+    if cfg.plot and history and world.is_main:
         plot_curves(history, out / "curves.png")
     return metrics
+
+
+def finish_epoch(
+    model: GraspNet,
+    val_ds: GraspViews,
+    metrics: dict[str, Any],
+    best: float,
+    cfg: TrainConfig,
+    model_cfg: ModelConfig,
+    categories: Sequence[str],
+    spec: PreprocessSpec,
+    data: dict[str, Any],
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    t0: float,
+) -> dict[str, Any]:
+    """Validate, append to ``metrics.jsonl``, write ``last.pt`` (and ``best.pt`` when it is the best yet)."""
+    out = Path(cfg.out)
+    if len(val_ds):
+        val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, collate_fn=collate, num_workers=0)
+        ev = evaluate(model, val_loader, model_cfg.head, model_cfg.input_size, categories)
+        metrics["val_grasp_accuracy"] = ev["grasp_accuracy"]
+        metrics["val_class_accuracy"] = ev["class_accuracy"]
+        metrics["val_images"] = ev["images"]
+    score = metrics.get("val_grasp_accuracy", -metrics["train_loss"])
+    is_best = score > best
+    metrics["best_val_grasp_accuracy"] = max(best, score)
+    metrics["seconds"] = time.perf_counter() - t0
+    with (out / "metrics.jsonl").open("a") as f:
+        f.write(json.dumps(metrics) + "\n")
+    ckpt = make_checkpoint(model, optimizer, scheduler, metrics["epoch"], metrics, categories, spec, data, cfg)
+    save_checkpoint(out / "last.pt", ckpt)
+    if is_best:
+        save_checkpoint(out / "best.pt", ckpt)
+    return metrics
+
+
+def write_debug(
+    folder: Path, world: World, epoch: int, model: nn.Module, order: list[int] | None, local: dict[str, float]
+) -> None:
+    """One line per epoch in ``folder/rank{R}.jsonl``: the views this rank drew, its weights' checksum, its loss."""
+    folder.mkdir(parents=True, exist_ok=True)
+    line = {"epoch": epoch, "indices": order, "checksum": state_checksum(model), "train_loss": local["train_loss"]}
+    with (folder / f"rank{world.rank}.jsonl").open("a") as f:
+        f.write(json.dumps(line) + "\n")
 
 
 def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
@@ -565,12 +639,20 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
 
 
 def main(args: argparse.Namespace) -> dict[str, Any]:
+    """``grasp-train``: one process, or (under ``torchrun``) one rank of a data-parallel run."""
+    with process_group() as world:
+        return run(args, world)
+
+
+def run(args: argparse.Namespace, world: World) -> dict[str, Any]:
     from training.data.sources import parse_sources
 
     model_cfg, cfg = configs_from_args(args)
-    records = parse_sources(cfg.data)
+    with main_first(world):  # rank 0 generates synthetic:N data into the cache, the others then read it
+        records = parse_sources(cfg.data)
+        val_records = parse_sources(cfg.val_data) if cfg.val_data else []
     if cfg.val_data:
-        train_records, val_records = records, parse_sources(cfg.val_data)
+        train_records = records
     else:
         train_records, val_records = split_records(records, cfg.val_fraction, cfg.seed)
     resume = None
