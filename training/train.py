@@ -13,7 +13,8 @@ Writes into ``--out``:
 ``--resume out/last.pt`` rebuilds the model from the checkpoint's config and
 continues at the next epoch with the same optimizer state. Augmentation draws
 come from ``(seed, epoch, index)`` so a resumed run sees the same views as an
-uninterrupted one.
+uninterrupted one. Under ``torchrun`` every process is one rank of a data-parallel run
+(:mod:`training.distributed`; rank 0 writes the files).
 """
 
 from __future__ import annotations
