@@ -42,6 +42,13 @@ if [ ! -e "$policy" ]; then
     chmod +x "$policy"
     trap 'rm -f "$policy"' EXIT
 fi
-apt-get update -qq
+# A registry that does not answer must not fail the whole suite: the tests that need a package skip,
+# naming it, and this says so here.
+if ! apt-get update -qq; then
+    echo "ci-deps: apt-get update failed; tests that need ${missing[*]} will skip" >&2
+    exit 0
+fi
 # --no-install-recommends: docker-compose would otherwise pull in the whole Docker engine.
-apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+if ! apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null; then
+    echo "ci-deps: could not install ${missing[*]}; tests that need them will skip" >&2
+fi
