@@ -32,7 +32,6 @@ import argparse
 import dataclasses
 import datetime as dt
 import json
-import math
 import shlex
 import shutil
 import sys
@@ -59,22 +58,18 @@ def _progress(msg: str) -> None:
 
 
 def build(args: argparse.Namespace) -> dict[str, Any]:
-    from training.cv import CVConfig, ModelKind, _fold_result, summarize
+    from training.cv import CVConfig, ModelKind, fold_result, summarize, train_head_on_cache
     from training.data.sources import parse_sources
     from training.data.splits import kfold
     from training.features import FeatureCache, cache_features, feature_batches
-    from training.losses import LossWeights
-    from training.models import GraspNet, build_head, build_model, save_checkpoint
+    from training.models import GraspNet, build_model, save_checkpoint
     from training.train import (
         GraspViews,
         categories_of,
         evaluate,
         freeze,
         load_samples,
-        make_optimizer,
-        make_scheduler,
         set_threads,
-        train_one_epoch,
     )
 
     t_start = time.perf_counter()
@@ -133,17 +128,7 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
         return FeatureCache.concat([cache] + ([extra_cache] if extra_cache is not None else []))
 
     def train_head(cache: FeatureCache, seed: int) -> tuple[torch.nn.Module, torch.optim.Optimizer]:
-        # training.cv.train_head_on_cache, keeping the optimizer for the checkpoint.
-        torch.manual_seed(seed)
-        head = build_head(mcfg, channels, side)
-        tcfg = cfg.train_config(work)
-        opt = make_optimizer(head.parameters(), tcfg)
-        sched = make_scheduler(opt, tcfg, math.ceil(len(cache) / cfg.batch_size))
-        gen = torch.Generator().manual_seed(seed)
-        for epoch in range(1, cfg.epochs + 1):
-            batches = feature_batches(cache, cfg.batch_size, True, gen)
-            train_one_epoch(head, batches, opt, mcfg.head, mcfg.input_size, LossWeights(), gen, epoch, sched)
-        return head, opt
+        return train_head_on_cache(cfg, mcfg, channels, side, cache, seed)
 
     from export.eval import evaluate as grasp_eval
     from service.runtime import OnnxRuntime
@@ -217,7 +202,7 @@ def build(args: argparse.Namespace) -> dict[str, Any]:
                 head, feature_batches(test_cache.select(te), cfg.batch_size, False), mcfg.head,
                 mcfg.input_size, categories,
             )  # fmt: skip
-            folds.append(_fold_result(f, len(tr) + len(extra_records), ev, time.perf_counter() - t1))
+            folds.append(fold_result(f, len(tr) + len(extra_records), ev, time.perf_counter() - t1))
             _progress(f"cv {split} fold {f}: grasp {ev['grasp_accuracy']:.3f} class {ev['class_accuracy']}")
             if split == "object" and f == args.bench_fold:
                 # This fold's model, exported: the benchmark's fp32 / int8 models on objects they never saw.

@@ -197,7 +197,7 @@ def time_per_image(model: torch.nn.Module, x: torch.Tensor, repeats: int = 20) -
     return 1000 * min(times)
 
 
-def _fold_result(f: int, n_train: int, ev: dict[str, Any], seconds: float) -> dict[str, Any]:
+def fold_result(f: int, n_train: int, ev: dict[str, Any], seconds: float) -> dict[str, Any]:
     return {
         "fold": f,
         "train_images": n_train,
@@ -226,7 +226,8 @@ def summarize(folds: list[dict[str, Any]]) -> dict[str, Any]:
 
 def train_head_on_cache(
     cfg: CVConfig, mcfg: ModelConfig, channels: int, side: int, train: FeatureCache, seed: int
-) -> torch.nn.Module:
+) -> tuple[torch.nn.Module, torch.optim.Optimizer]:
+    """Train a head on cached backbone features; returns it with its optimizer (a checkpoint keeps both)."""
     torch.manual_seed(seed)
     head = build_head(mcfg, channels, side)
     tcfg = cfg.train_config(Path(cfg.out))
@@ -236,7 +237,7 @@ def train_head_on_cache(
     for epoch in range(1, cfg.epochs + 1):
         batches = feature_batches(train, cfg.batch_size, True, gen)
         train_one_epoch(head, batches, opt, mcfg.head, mcfg.input_size, LossWeights(), gen, epoch, sched)
-    return head
+    return head, opt
 
 
 def run_cached(
@@ -316,7 +317,7 @@ def run_cached(
             for f, (tr, te) in enumerate(kfold(records, cfg.folds, split, cfg.seed)):
                 t1 = time.perf_counter()
                 parts = [train_cache.select(tr)] + ([extra_cache] if extra_cache is not None else [])
-                head = train_head_on_cache(cfg, mcfg, channels, side, FeatureCache.concat(parts), cfg.seed + f)
+                head, _ = train_head_on_cache(cfg, mcfg, channels, side, FeatureCache.concat(parts), cfg.seed + f)
                 ev = evaluate(
                     head,
                     feature_batches(test_cache.select(te), cfg.batch_size, False),
@@ -324,7 +325,7 @@ def run_cached(
                     cfg.input_size,
                     categories,
                 )
-                folds.append(_fold_result(f, len(tr) + len(extra), ev, time.perf_counter() - t1))
+                folds.append(fold_result(f, len(tr) + len(extra), ev, time.perf_counter() - t1))
                 if ms is None:
                     ms = time_per_image(GraspNet(mcfg, backbone, head), x_timing)
                 print(f"{kind.name} {split} fold {f}: grasp accuracy {ev['grasp_accuracy']:.3f}", file=sys.stderr)
@@ -355,7 +356,7 @@ def run_finetune(
                     "grasp_accuracy": m["val_grasp_accuracy"],
                     "class_accuracy": m["val_class_accuracy"],
                 }
-                folds.append(_fold_result(f, len(train_records), ev, time.perf_counter() - t1))
+                folds.append(fold_result(f, len(train_records), ev, time.perf_counter() - t1))
                 if ms is None:
                     from training.models import load_checkpoint
 
