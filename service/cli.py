@@ -18,12 +18,16 @@ import logging
 import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 
-from service.runtime import ModelLoadError, OnnxRuntime
-from service.server import GraspServer, StartupError
-from service.settings import DEFAULT_MODEL, Settings
+# Nothing here may import cv2 (service.runtime and service.server do): OpenCV's pixel cap is read from the
+# environment when it loads, so cli() sets it from the settings first and imports the server after.
+from service.settings import DEFAULT_MODEL, Settings, apply_opencv_limits
+
+if TYPE_CHECKING:
+    from service.runtime import OnnxRuntime
 
 log = logging.getLogger("service.cli")
 
@@ -56,6 +60,8 @@ def configure_logging(level: str) -> None:
 
 
 async def serve(settings: Settings, runtime: OnnxRuntime) -> None:
+    from service.server import GraspServer
+
     server = GraspServer(settings, runtime)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -113,6 +119,10 @@ def cli(argv: list[str] | None = None) -> None:
         _fail("invalid settings: " + "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()))
         return
     configure_logging(settings.log_level)
+    apply_opencv_limits(settings)
+    from service.runtime import ModelLoadError, OnnxRuntime
+    from service.server import StartupError
+
     try:
         runtime = OnnxRuntime(settings.model, settings)
     except ModelLoadError as exc:

@@ -6,7 +6,9 @@ environment after start-up.
 
 from __future__ import annotations
 
+import logging
 import os
+import sys
 from pathlib import Path
 
 from pydantic import Field, SecretStr, model_validator
@@ -101,3 +103,20 @@ class Settings(BaseSettings):
             return max(1, len(os.sched_getaffinity(0)))
         except AttributeError:  # not on Linux
             return max(1, os.cpu_count() or 1)
+
+
+def apply_opencv_limits(settings: Settings) -> bool:
+    """Set OpenCV's own decoder pixel cap (``OPENCV_IO_MAX_IMAGE_PIXELS``) to ``settings.max_image_pixels``.
+
+    A second line of defence behind the header checks of :mod:`service.preprocess`: OpenCV reads the
+    variable once, when the library loads, so this must run before anything imports ``cv2`` (grasp-serve
+    calls it first thing). Returns ``False`` when ``cv2`` is already loaded and the cap could not be applied.
+    """
+    value = str(settings.max_image_pixels)
+    already = "cv2" in sys.modules and os.environ.get("OPENCV_IO_MAX_IMAGE_PIXELS") != value
+    os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = value
+    if already:
+        logging.getLogger("service.settings").warning(
+            "cv2 was imported before the pixel cap was set: OpenCV keeps its default (the header checks still apply)"
+        )
+    return not already

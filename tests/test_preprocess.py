@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import struct
-import zlib
 from pathlib import Path
 
 import cv2
@@ -15,6 +14,7 @@ from hypothesis import strategies as st
 
 from service import geometry as g
 from service import preprocess as pp
+from tests import bombs
 
 SPEC = pp.PreprocessSpec()
 
@@ -139,14 +139,8 @@ def test_inverse_mapping_matches_the_pixels(h: int, w: int) -> None:
     assert back[g.X] == pytest.approx(cx, abs=0.15 * box.scale)
 
 
-def _png_header(width: int, height: int) -> bytes:
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    chunk = struct.pack(">I", len(ihdr)) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
-    return b"\x89PNG\r\n\x1a\n" + chunk
-
-
 def test_decompression_bomb_refused_from_header() -> None:
-    bomb = _png_header(100_000, 100_000) + b"\x00" * 64
+    bomb = bombs.png_header(100_000, 100_000) + b"\x00" * 64
     with pytest.raises(pp.ImageTooLargeError, match="100000x100000"):
         pp.decode_rgb(bomb)
     with pytest.raises(pp.ImageTooLargeError):
@@ -160,6 +154,98 @@ def test_declared_size_of_real_formats(tmp_path: Path) -> None:
         ok, buf = cv2.imencode(ext, img)
         assert ok
         assert pp.declared_size(buf.tobytes()) == (53, 37), ext
+
+
+@pytest.mark.parametrize("name", sorted(set(bombs.BOMBS) - {"BigTIFF"}))
+def test_formats_outside_the_contract_never_reach_the_decoder(name: str) -> None:
+    # Small, valid files that OpenCV decodes without complaint: refused by name, so from their magic bytes.
+    build, _ = bombs.BOMBS[name]
+    small = build(64)
+    assert cv2.imdecode(np.frombuffer(small, np.uint8), cv2.IMREAD_UNCHANGED) is not None
+    assert pp.sniff_format(small) == name
+    for decode, what in ((pp.decode_rgb, "rgb"), (pp.decode_depth, "depth")):
+        with pytest.raises(pp.ImageFormatError, match=f"^{what}: {name} images are not accepted"):
+            decode(small)
+    with pytest.raises(pp.ImageFormatError, match="TIFF images are not accepted; send PNG or JPEG"):
+        pp.decode_rgb(cv2.imencode(".tiff", np.zeros((8, 8, 3), np.uint8))[1].tobytes())
+
+
+def test_bigtiff_depth_is_read_and_its_declared_size_checked() -> None:
+    small = bombs.bigtiff(40)
+    assert pp.sniff_format(small) == "BigTIFF" and pp.declared_size(small) == (40, 40)
+    depth = pp.decode_depth(small)
+    assert depth.shape == (40, 40) and depth.dtype == np.float32
+    # The 16383 x 16383 one (1 MB of deflate) is refused from its header: no 1 GB float image is decoded.
+    with pytest.raises(pp.ImageTooLargeError, match="declares 16383x16383 pixels"):
+        pp.decode_depth(bombs.bigtiff(small=True))
+
+
+def test_tiff_tile_size_is_checked_too() -> None:
+    # A small image with huge tiles: OpenCV sizes its tile buffer from the tile tags, not from the image size.
+    tif = bytearray(cv2.imencode(".tiff", np.ones((8, 8), np.float32))[1].tobytes())
+    (ifd,) = struct.unpack_from("<I", tif, 4)
+    (count,) = struct.unpack_from("<H", tif, ifd)
+    entries = [bytes(tif[ifd + 2 + 12 * k : ifd + 14 + 12 * k]) for k in range(count)]
+    tiles = [struct.pack("<HHII", 322, 4, 1, 16000), struct.pack("<HHII", 323, 4, 1, 16000)]
+    entries = sorted(entries + tiles, key=lambda e: struct.unpack_from("<H", e)[0])
+    tif[ifd : ifd + 2 + 12 * count + 4] = struct.pack("<H", len(entries)) + b"".join(entries) + bytes(4)
+    with pytest.raises(pp.ImageTooLargeError, match="16000x16000 tiles"):
+        pp.decode_depth(bytes(tif))
+
+
+def test_jpeg_without_a_frame_header_is_refused_from_its_header() -> None:
+    # SOI then junk: no size can be read, so it never reaches the decoder (nor a byte-by-byte scan of 8 MB).
+    with pytest.raises(pp.ImageDecodeError, match="no readable size in its JPEG header"):
+        pp.decode_rgb(b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + b"\x00\x01" * (4 << 20))
+    jpg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+    sof = jpg.index(b"\xff\xc0")
+    no_frame = jpg[:sof] + jpg[sof + 2 + 17 :]  # the SOF0 segment cut out
+    with pytest.raises(pp.ImageDecodeError, match="no readable size"):
+        pp.decode_rgb(no_frame)
+
+
+def test_npy_shape_whose_product_overflows_is_too_large() -> None:
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "<u2", "fortran_order": False, "shape": (2**32, 2**32)})
+    # numpy's own product of that shape wraps around to 0
+    with pytest.raises(pp.ImageTooLargeError, match="larger than"):
+        pp.decode_depth(buf.getvalue() + b"\x00" * 64)
+    buf = io.BytesIO()
+    np.save(buf, np.zeros((4, 4), np.complex128))
+    with pytest.raises(pp.ImageDecodeError, match="expected uint16"):
+        pp.decode_depth(buf.getvalue())
+
+
+_CAP_CHECK = """
+import numpy as np
+from service.settings import Settings, apply_opencv_limits
+assert apply_opencv_limits(Settings(max_image_pixels=100))
+import cv2
+ok, png = cv2.imencode(".png", np.zeros((20, 20), np.uint8))
+try:
+    img = cv2.imdecode(png, cv2.IMREAD_UNCHANGED)
+except cv2.error as exc:
+    img = None
+    assert "CV_IO_MAX_IMAGE_PIXELS" in str(exc), exc
+print("refused" if img is None else "decoded")
+"""
+
+
+def test_opencv_pixel_cap_follows_the_settings_when_set_before_cv2_loads() -> None:
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", _CAP_CHECK], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["refused"]  # 400 pixels > 100: OpenCV itself refused it
+    # grasp-serve applies it before importing anything that loads cv2.
+    res = subprocess.run(
+        [sys.executable, "-c", "import sys, service.cli; print('cv2' in sys.modules)"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.stdout.split() == ["False"], res.stderr
 
 
 @pytest.mark.parametrize(
