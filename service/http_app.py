@@ -27,6 +27,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from service.auth import ApiKeyMiddleware
 from service.demo import install_demo
 from service.errors import BadInput, BadRequest, ServiceError, TooLarge, UnsupportedMediaType
+from service.limits import BodyBudget
 from service.metrics import CONTENT_TYPE, Metrics
 from service.pipeline import Camera, Detector, Options, detection_json
 from service.settings import Settings
@@ -406,5 +407,13 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
     if settings.api_key is not None:
         # Added first, so it runs inside AccessMiddleware: refused calls are still logged and counted.
         app.add_middleware(ApiKeyMiddleware, api_key=settings.api_key.get_secret_value(), metrics=metrics)
+    # Added before AccessMiddleware, so it runs inside it: its refusals are logged and counted too.
+    app.add_middleware(
+        BodyBudget,
+        budget_bytes=settings.max_inflight_body_bytes,
+        timeout_s=settings.request_timeout_ms / 1000.0,
+        retry_after_s=settings.retry_after_s,
+        metrics=metrics,
+    )
     app.add_middleware(AccessMiddleware, metrics=metrics, max_body_bytes=settings.max_body_bytes)
     return app

@@ -8,8 +8,9 @@
 * ``grasp_batch_size`` histogram of the batches run;
 * ``grasp_queue_depth`` gauge of requests waiting for inference;
 * ``grasp_inflight_requests`` gauge of requests anywhere in the pipeline;
+* ``grasp_http_body_bytes`` gauge of HTTP body bytes reserved (:mod:`service.limits`);
 * ``grasp_rejected_requests_total{reason}`` counter (``queue_full``,
-  ``deadline``, ``bad_input``, ``too_large``, ``not_ready``);
+  ``deadline``, ``bad_input``, ``too_large``, ``not_ready``, ``body_budget``, ...);
 * ``grasp_stream_skipped_frames_total`` counter (freshest-frame streams);
 * ``grasp_model_info{name, version, head, precision, path}``.
 """
@@ -50,6 +51,9 @@ class Metrics:
         self.queue_depth = Gauge("grasp_queue_depth", "Requests waiting for inference", registry=r)
         self.inflight = Gauge(
             "grasp_inflight_requests", "Requests admitted to the pipeline, not yet answered", registry=r
+        )
+        self.body_bytes = Gauge(
+            "grasp_http_body_bytes", "Bytes of HTTP request bodies being received or held (reserved)", registry=r
         )
         self.rejected = Counter("grasp_rejected_requests", "Requests rejected, by reason", ("reason",), registry=r)
         self.skipped_frames = Counter(

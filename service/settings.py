@@ -48,6 +48,12 @@ class Settings(BaseSettings):
     stream_window: int = Field(default=4, ge=1, description="frames of one StreamDetect stream processed at once")
 
     max_body_bytes: int = Field(default=32 * 1024 * 1024, ge=1024, description="largest HTTP request body")
+    max_inflight_body_bytes: int = Field(
+        default=64 * 1024 * 1024,
+        ge=1024,
+        description="HTTP request bodies being received or held at once, in bytes (each counts its Content-Length, "
+        "at least 64 KiB); a request that does not fit gets 503 before its body is read",
+    )
     max_image_pixels: int = Field(
         default=4096 * 4096, ge=1, description="largest image (width x height), checked first"
     )
@@ -86,6 +92,8 @@ class Settings(BaseSettings):
             raise ValueError("grpc_tls_cert and grpc_tls_key must be set together")
         if self.grpc_tls_client_ca is not None and self.grpc_tls_cert is None:
             raise ValueError("grpc_tls_client_ca needs grpc_tls_cert and grpc_tls_key")
+        if self.max_inflight_body_bytes < self.max_body_bytes:
+            raise ValueError("max_inflight_body_bytes must be at least max_body_bytes, or the largest bodies never fit")
         if self.api_key is not None:
             key = self.api_key.get_secret_value()
             if not key:
