@@ -26,51 +26,26 @@ import argparse
 import json
 import re
 import shutil
-import socket
 import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
-
-import httpx
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from client.frames import dataset_frames, synthetic_frame  # noqa: E402
 from client.http_transport import GRASP_PATH, DetectOptions, build_request, encode_body  # noqa: E402
+from tests.launcher import ServeProcess  # noqa: E402
 
 TOOLS = ("hey", "wrk")
 DEFAULT_MODEL = REPO / "service" / "models" / "default.onnx"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def start_server(model: Path, extra: list[str], log: Path) -> tuple[subprocess.Popen[str], str]:
-    port = free_port()
-    cmd = [sys.executable, "-m", "service.cli", "--model", str(model), "--host", "127.0.0.1"]
-    cmd += ["--http-port", str(port), "--grpc-port", str(free_port()), "--log-level", "warning", *extra]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=log.open("w"), text=True)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit(f"grasp-serve exited ({proc.returncode}): {log.read_text()[-1500:]}")
-        try:
-            if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    raise SystemExit("grasp-serve did not become ready in 120 s")
+def start_server(model: Path, extra: list[str], log: Path) -> ServeProcess:
+    return ServeProcess(model, *extra, log=log, ready_timeout_s=120).start()
 
 
 def _ms(value: str, unit: str) -> float:
@@ -192,7 +167,8 @@ def main(args: argparse.Namespace) -> int:
             model = args.model or DEFAULT_MODEL
             if not model.is_file():
                 raise SystemExit(f"model not found: {model} (pass --model or --target)")
-            proc, url = start_server(model, args.serve_arg, tmp / "serve.log")
+            proc = start_server(model, args.serve_arg, tmp / "serve.log")
+            url = proc.http
         try:
             print(
                 f"target {url}, body {len(body) / 1e6:.2f} MB ({frame.frame_id}), concurrency {args.concurrency}, "
@@ -223,8 +199,7 @@ def main(args: argparse.Namespace) -> int:
             rows.update({t: None for t in missing})
         finally:
             if proc is not None:
-                proc.terminate()
-                proc.wait(timeout=20)
+                proc.stop(20)
 
     ref = rows["grasp-loadtest"]
     assert ref is not None

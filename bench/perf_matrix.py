@@ -21,6 +21,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
+sys.path.insert(0, str(REPO))
+
+from tests.launcher import ServeProcess  # noqa: E402
+
 READY = re.compile(r"ready to accept: http=(\S+) grpc=(\S+)")
 
 
@@ -34,16 +38,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     return p
 
 
-def start_server(model: str, batching: bool) -> tuple[subprocess.Popen[str], str, str]:
-    cmd = [str(BIN / "grasp-serve"), "--model", model, "--http-port", "0", "--grpc-port", "0"]
-    if not batching:
-        cmd += ["--max-batch-size", "1"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    assert proc.stdout is not None
-    for line in proc.stdout:
-        if m := READY.search(line):
-            return proc, m.group(1), m.group(2)
-    raise SystemExit(f"grasp-serve exited with {proc.wait()} before it was ready ({model})")
+def start_server(model: str, batching: bool) -> ServeProcess:
+    return ServeProcess(Path(model), *([] if batching else ["--max-batch-size", "1"]), ready_timeout_s=120).start()
 
 
 def loadtest(target: str, stream: bool, concurrency: int, args: argparse.Namespace) -> dict:
@@ -62,10 +58,10 @@ def main(args: argparse.Namespace) -> None:
     rows = []
     for name, path in models:
         for batching in (True, False):
-            proc, http, grpc = start_server(path, batching)
+            srv = start_server(path, batching)
             try:
                 for label, scheme, stream in transports:
-                    target = f"{scheme}://{http if scheme == 'http' else grpc}"
+                    target = srv.http if scheme == "http" else srv.grpc
                     one = loadtest(target, stream, 1, args)
                     sat = loadtest(target, stream, args.saturate, args)
                     errors = one["errors"] + sat["errors"]
@@ -76,8 +72,7 @@ def main(args: argparse.Namespace) -> None:
                     )
                     print(rows[-1], file=sys.stderr, flush=True)
             finally:
-                proc.terminate()
-                proc.wait(timeout=30)
+                srv.stop(30)
     c = args.saturate
     print(
         f"| transport | model | batching | c=1 p50 ms | c=1 p99 ms | c=1 req/s | c={c} req/s | c={c} p50 ms "

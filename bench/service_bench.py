@@ -22,10 +22,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import queue
-import re
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -41,13 +38,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
 
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
 from service.pipeline import decode_images, prepare, rank  # noqa: E402
 from service.runtime import OnnxRuntime  # noqa: E402
 from service.settings import DEFAULT_MODEL, Settings  # noqa: E402
+from tests.launcher import ServeProcess  # noqa: E402
 
 CORNELL = REPO.parent / "shared" / "data" / "cornell" / "01"
 MSG = 16 * 1024 * 1024
@@ -93,33 +90,23 @@ def samples_ms(fn: Callable[[], object], n: int, warmup: int = 3) -> list[float]
     return times
 
 
-class Served:
+class Served(ServeProcess):
+    """``grasp-serve`` on free ports (tests/launcher.py); ``grpc`` here is the ``host:port`` gRPC address."""
+
     def __init__(self, model: Path, env: dict[str, str]) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "--model", str(model), "--http-port", "0", "--grpc-port", "0"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-            cwd=REPO,
-            env={**os.environ, "GRASP_LOG_LEVEL": "warning", **env},
-        )
-        lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()  # type: ignore[union-attr]
-        m = re.search(r"http=([\d.]+):(\d+) grpc=([\d.]+):(\d+)", lines.get(timeout=120))
-        assert m
-        self.http = f"http://{m.group(1)}:{m.group(2)}"
-        self.grpc = f"{m.group(3)}:{m.group(4)}"
-        while httpx.get(self.http + "/readyz").status_code != 200:
-            time.sleep(0.05)
+        super().__init__(model, env=env, ready_timeout_s=120)
+        self.start()
+        self.grpc = self.grpc_addr
 
     def batch_histogram(self) -> dict[str, float]:
-        text = httpx.get(self.http + "/metrics").text
-        fam = next(f for f in text_string_to_metric_families(text) if f.name == "grasp_batch_size")
-        return {s.labels.get("le", s.name.removeprefix("grasp_batch_size_")): s.value for s in fam.samples}
+        return {
+            labels.get("le", name.removeprefix("grasp_batch_size_")): v
+            for name, labels, v in self.metric_samples()
+            if name.startswith("grasp_batch_size")
+        }
 
     def close(self) -> None:
-        self.proc.terminate()
-        self.proc.wait(60)
+        self.stop(60)
 
 
 def http_body(rgb_png: bytes, depth_png: bytes) -> tuple[bytes, dict[str, str]]:

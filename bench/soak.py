@@ -24,13 +24,7 @@ import argparse
 import asyncio
 import contextlib
 import json
-import os
-import queue
-import re
-import signal
-import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,49 +43,21 @@ if str(REPO) not in sys.path:  # run as a script: python bench/soak.py
 from client.loadtest import LoadConfig, run_load  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
+from tests.launcher import ServeProcess  # noqa: E402
 
 
-class Server:
-    """``grasp-serve`` on free ports; ``env`` sets ``GRASP_*`` settings."""
+class Server(ServeProcess):
+    """``grasp-serve`` on free ports (tests/launcher.py), at ``nice`` 5, with its memory, fds and threads sampled.
+
+    ``env`` sets ``GRASP_*`` settings. Client and server share the cores: a server at a lower priority cannot
+    starve the load generator, whose lag would otherwise count as the server's latency (open-loop latency
+    runs from the schedule).
+    """
 
     def __init__(self, model: Path | None, env: dict[str, str], nice: int = 5) -> None:
-        args = [sys.executable, "-m", "service.cli", "--http-port", "0", "--grpc-port", "0"]
-        if model is not None:
-            args += ["--model", str(model)]
-        self.proc = subprocess.Popen(
-            args,
-            cwd=REPO,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env={**os.environ, "GRASP_LOG_LEVEL": "warning", **env},
-            # Client and server share the cores: a server at a lower priority cannot starve the load generator,
-            # whose lag would otherwise count as the server's latency (open-loop latency runs from the schedule).
-            preexec_fn=(lambda: os.nice(nice)) if nice else None,
-        )
-        lines: queue.Queue[str] = queue.Queue()
-        self.stderr: list[str] = []
-        out, err = self.proc.stdout, self.proc.stderr
-        assert out is not None and err is not None
-        threading.Thread(target=lambda: [lines.put_nowait(ln) for ln in out], daemon=True).start()
-        threading.Thread(target=lambda: self.stderr.extend(err), daemon=True).start()
-        try:
-            line = lines.get(timeout=90)
-        except queue.Empty:
-            self.proc.kill()
-            raise RuntimeError("grasp-serve printed no ready line: " + "".join(self.stderr[-5:])) from None
-        m = re.search(r"http=[\d.]+:(\d+) grpc=[\d.]+:(\d+)", line)
-        if not m:
-            raise RuntimeError(line)
-        self.http = f"http://127.0.0.1:{m.group(1)}"
-        self.grpc = f"grpc://127.0.0.1:{m.group(2)}"
-        self.grpc_addr = f"127.0.0.1:{m.group(2)}"
-        deadline = time.monotonic() + 60
-        while httpx.get(self.http + "/readyz").status_code != 200:
-            if time.monotonic() > deadline:
-                raise RuntimeError("grasp-serve never became ready")
-            time.sleep(0.05)
-        self.ps = psutil.Process(self.proc.pid)
+        super().__init__(model, env=env, nice=nice)
+        self.start()
+        self.ps = psutil.Process(self.pid)
 
     def sample(self) -> dict[str, float]:
         return {
@@ -100,10 +66,8 @@ class Server:
             "threads": self.ps.num_threads(),
         }
 
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        return self.proc.wait(timeout=60)
+    def stop(self, timeout: float = 60.0) -> int:
+        return super().stop(timeout)
 
 
 def _cfg(target: str, **kw: Any) -> LoadConfig:

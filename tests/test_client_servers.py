@@ -1,7 +1,7 @@
 """Real servers for the client and load-test tests (fixtures and helpers; the checks of the helpers themselves).
 
-* :func:`grasp_server`: the real ``grasp-serve`` (``python -m service.cli``) in a
-  subprocess on 127.0.0.1, on a tiny ONNX model from :mod:`tests.tiny_model`.
+* :func:`grasp_server`: the real ``grasp-serve`` in a subprocess on 127.0.0.1
+  (:class:`tests.launcher.ServeProcess`), on a tiny ONNX model from :mod:`tests.tiny_model`.
 * :class:`FakeHttpServer`: a tiny FastAPI app on uvicorn (in a thread) that
   answers ``POST /v1/grasp`` slowly, with a capacity, or with a chosen error.
 * :class:`FakeGrpcServer`: a tiny ``grpc`` server of ``grasp.v1.GraspDetector``
@@ -14,10 +14,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import queue
-import socket
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -34,109 +30,51 @@ from fastapi.responses import JSONResponse
 
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
+from tests.launcher import HOST, ServeProcess
+from tests.launcher import free_port as free_port  # re-exported: the client tests import it from here
 from tests.tiny_model import LABELS, make_model
 
-REPO = Path(__file__).resolve().parents[1]
-HOST = "127.0.0.1"
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind((HOST, 0))
-        return int(s.getsockname()[1])
-
-
-@dataclass
-class ServerHandle:
-    http: str
-    grpc: str
-    proc: subprocess.Popen[str]
-    log: Path
+class ServerHandle(ServeProcess):
+    """A :class:`tests.launcher.ServeProcess` that counts its finished requests."""
 
     def http_count(self, method: str = "POST /v1/grasp") -> float:
         """Requests the server has finished for ``method`` (from its Prometheus metrics)."""
-        return _metric_count(self.http, "http", method)
+        return self.count("http", method)
 
     def grpc_count(self, method: str) -> float:
-        return _metric_count(self.http, "grpc", method)
+        return self.count("grpc", method)
 
 
-def _metric_count(http: str, protocol: str, method: str) -> float:
-    text = httpx.get(http + "/metrics", timeout=5).text
-    total = 0.0
-    for line in text.splitlines():
-        if (
-            line.startswith("grasp_request_duration_seconds_count{")
-            and f'protocol="{protocol}"' in line
-            and f'method="{method}"' in line
-        ):
-            total += float(line.rsplit(" ", 1)[1])
-    return total
+# The names the client tests use, on the one launcher (tests/launcher.py).
 
 
-def start_grasp_server(
-    model: Path, log: Path, http_port: int = 0, grpc_port: int = 0, *extra: str
-) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "service.cli", "--model", str(model), "--host", HOST]
-    cmd += ["--http-port", str(http_port), "--grpc-port", str(grpc_port), "--log-level", "warning", *extra]
-    # stderr to a file: a pipe nobody reads would fill up and stall the server.
-    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=log.open("w"), text=True)
+def start_grasp_server(model: Path, log: Path, http_port: int = 0, grpc_port: int = 0, *extra: str) -> ServerHandle:
+    """Launched, not yet ready: :func:`wait_ready` waits."""
+    srv = ServerHandle(model, *extra, http_port=http_port, grpc_port=grpc_port, log=log)
+    srv.launch()
+    return srv
 
 
-def wait_ready(proc: subprocess.Popen[str], log: Path, timeout_s: float = 90.0) -> tuple[str, str]:
+def wait_ready(proc: ServerHandle, log: Path | None = None, timeout_s: float = 90.0) -> tuple[str, str]:
     """Wait for grasp-serve's ready line and ``/readyz``; returns ``(http_url, grpc_url)``."""
-    lines: queue.SimpleQueue[str] = queue.SimpleQueue()
-    assert proc.stdout is not None
-    out = proc.stdout
-
-    def pump() -> None:
-        for x in out:
-            lines.put(x)
-
-    threading.Thread(target=pump, daemon=True).start()
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if proc.poll() is not None:
-            raise RuntimeError(f"grasp-serve exited with {proc.returncode}: {log.read_text()[-2000:]}")
-        try:
-            line = lines.get(timeout=max(0.01, min(0.5, deadline - time.monotonic())))
-        except queue.Empty:
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"grasp-serve not ready in {timeout_s} s: {log.read_text()[-2000:]}") from None
-            continue
-        if line.startswith("grasp-serve ready to accept:"):
-            parts = dict(p.split("=", 1) for p in line.split(":", 1)[1].split())
-            http, grpc_ = "http://" + parts["http"], "grpc://" + parts["grpc"]
-            break
-    while time.monotonic() < deadline:
-        with contextlib.suppress(httpx.HTTPError):
-            if httpx.get(http + "/readyz", timeout=2).status_code == 200:
-                return http, grpc_
-        time.sleep(0.05)
-    raise RuntimeError("grasp-serve never became ready")
+    proc.ready_timeout_s = timeout_s
+    proc.wait_ready()
+    return proc.http, proc.grpc
 
 
-def stop_process(proc: subprocess.Popen[str]) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-    if proc.stdout is not None:
-        proc.stdout.close()
+def stop_process(proc: ServerHandle) -> None:
+    proc.stop(timeout=15)
 
 
 @contextlib.contextmanager
 def grasp_server(model: Path, workdir: Path, *extra: str) -> Iterator[ServerHandle]:
-    log = workdir / f"serve-{time.monotonic_ns()}.log"
-    proc = start_grasp_server(model, log, 0, 0, *extra)
+    srv = ServerHandle(model, *extra, log=workdir / f"serve-{time.monotonic_ns()}.log")
+    srv.start()
     try:
-        http, grpc_ = wait_ready(proc, log)
-        yield ServerHandle(http, grpc_, proc, log)
+        yield srv
     finally:
-        stop_process(proc)
+        srv.stop(timeout=15)
 
 
 @pytest.fixture(scope="session")

@@ -20,8 +20,8 @@ import httpx
 import pytest
 
 from service.runtime import OnnxRuntime
+from tests.launcher import ServeProcess
 from tests.service_harness import ServerThread, png, scene, server_settings
-from tests.test_service_lifecycle import Served
 from tests.tiny_model import LABELS, make_model
 
 RGB, DEPTH = scene(seed=5)
@@ -143,18 +143,18 @@ def test_reload_takes_no_path_from_the_request(server: ServerThread) -> None:
 
 def test_sighup_reloads_and_a_broken_model_keeps_the_old_one(served_dir: tuple[Path, Path, Path]) -> None:
     live, _, v2 = served_dir
-    srv = Served(live, {"GRASP_SHUTDOWN_GRACE_S": "5"})
+    srv = ServeProcess(live, env={"GRASP_SHUTDOWN_GRACE_S": "5"}).start()
     try:
         assert answer(srv.http)[0] == "1.0.0"
         install(v2, live)
-        srv.proc.send_signal(signal.SIGHUP)
+        srv.signal(signal.SIGHUP)
         deadline = time.monotonic() + 30
         while httpx.get(srv.http + "/v1/models").json()["version"] != "2.0.0":
             assert time.monotonic() < deadline, "SIGHUP did not reload"
             time.sleep(0.05)
         assert answer(srv.http)[0] == "2.0.0"
         live.write_bytes(b"broken")
-        srv.proc.send_signal(signal.SIGHUP)
+        srv.signal(signal.SIGHUP)
         deadline = time.monotonic() + 30
         while not any("reload failed" in ln for ln in srv.stderr):
             assert time.monotonic() < deadline, "the failed reload was not logged"
@@ -162,5 +162,4 @@ def test_sighup_reloads_and_a_broken_model_keeps_the_old_one(served_dir: tuple[P
         assert srv.proc.poll() is None
         assert answer(srv.http)[0] == "2.0.0"
     finally:
-        srv.proc.send_signal(signal.SIGTERM)
-        assert srv.proc.wait(timeout=30) == 0
+        assert srv.stop(timeout=30) == 0

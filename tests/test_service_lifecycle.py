@@ -3,14 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
-import queue
-import re
 import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -23,6 +19,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
 from service.settings import DEFAULT_MODEL
+from tests.launcher import ServeProcess
 from tests.service_harness import png, scene
 from tests.tiny_model import LABELS, make_model
 
@@ -79,36 +76,6 @@ def test_port_in_use_fails_cleanly(tmp_path: Path) -> None:
     assert_clean_failure(res, f"127.0.0.1:{port}")
 
 
-class Served:
-    """A running ``grasp-serve`` subprocess; its ports come from the line it prints when ready."""
-
-    def __init__(self, model: Path, env: dict[str, str]) -> None:
-        self.proc = subprocess.Popen(
-            [*SERVE, "--model", str(model), "--http-port", "0", "--grpc-port", "0"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env={**os.environ, **env},
-        )
-        lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=lambda: [lines.put(ln) for ln in self.proc.stdout], daemon=True).start()  # type: ignore[union-attr]
-        self.stderr: list[str] = []
-        threading.Thread(target=lambda: self.stderr.extend(self.proc.stderr), daemon=True).start()  # type: ignore[arg-type]
-        try:
-            line = lines.get(timeout=60)
-        except queue.Empty:
-            self.proc.kill()
-            raise AssertionError("grasp-serve printed no ready line") from None
-        m = re.search(r"http=127\.0\.0\.1:(\d+) grpc=127\.0\.0\.1:(\d+)", line)
-        assert m, line
-        self.http = f"http://127.0.0.1:{m.group(1)}"
-        self.grpc = f"127.0.0.1:{m.group(2)}"
-        deadline = time.monotonic() + 30
-        while httpx.get(self.http + "/readyz").status_code != 200:
-            assert time.monotonic() < deadline, "never ready"
-            time.sleep(0.02)
-
-
 def admitted(http: str) -> float:
     """Requests in the pipeline plus requests answered 200/OK, from ``/metrics``."""
     fams = {f.name: f for f in text_string_to_metric_families(httpx.get(http + "/metrics", timeout=10).text)}
@@ -127,56 +94,58 @@ def test_sigterm_under_load_finishes_admitted_requests_and_exits_0(tmp_path: Pat
     # A model of some real cost and no batching, so that a queue of admitted work exists at SIGTERM.
     model = make_model(tmp_path, "multigrasp", LABELS, width=64)
     env = {"GRASP_MAX_BATCH_SIZE": "1", "GRASP_INTRA_OP_THREADS": "1", "GRASP_SHUTDOWN_GRACE_S": "20"}
-    srv = Served(model, env)
-    rgb, depth = scene()
-    files = {"rgb": ("r.png", png(rgb)), "depth": ("d.png", png(depth))}
-    raw_req = pb.DetectRequest(
-        rgb=pb.Image(raw=pb.RawImage(data=rgb.tobytes(), height=480, width=640, channels=3, dtype=pb.DTYPE_UINT8)),
-        depth=pb.Image(raw=pb.RawImage(data=depth.tobytes(), height=480, width=640, channels=1, dtype=pb.DTYPE_UINT16)),
-    )
-    n_http, n_grpc = 24, 8
-    channel = grpc.insecure_channel(srv.grpc, options=[("grpc.max_send_message_length", 16 << 20)])
-    stub = pb_grpc.GraspDetectorStub(channel)
-    grpc.channel_ready_future(channel).result(timeout=10)
-
-    def http_call() -> tuple[object, float]:
-        try:
-            return httpx.post(srv.http + "/v1/grasp", files=files, timeout=60).status_code, time.monotonic()
-        except httpx.HTTPError as exc:
-            return exc, time.monotonic()
-
-    def grpc_call() -> tuple[object, float]:
-        try:
-            return len(stub.Detect(raw_req, timeout=60).grasps), time.monotonic()
-        except grpc.RpcError as exc:
-            return exc, time.monotonic()
-
-    with ThreadPoolExecutor(n_http + n_grpc) as pool:
-        futs = [pool.submit(http_call) for _ in range(n_http)] + [pool.submit(grpc_call) for _ in range(n_grpc)]
-        # SIGTERM once every request is admitted (inside the pipeline or answered): what was sent but not yet
-        # read by the server is not admitted, and is allowed to be refused.
-        deadline = time.monotonic() + 30
-        while admitted(srv.http) < n_http + n_grpc:
-            assert time.monotonic() < deadline, "requests were never admitted"
-            time.sleep(0.01)
-        t_signal = time.monotonic()
-        srv.proc.send_signal(signal.SIGTERM)
-        results = [f.result() for f in futs]
-    channel.close()
-    http_res, grpc_res = results[:n_http], results[n_http:]
-    assert [r for r, _ in http_res] == [200] * n_http, http_res
-    assert [r for r, _ in grpc_res] == [5] * n_grpc, grpc_res
-    assert any(t > t_signal for _, t in results), "nothing was still in flight at SIGTERM: the test proves nothing"
-    # New work is refused now (connection refused, or 503 while the listener closes).
+    # log_level None: the default (info), so that every request's access line reaches stderr.
+    srv = ServeProcess(model, env=env, log_level=None).start()
     try:
-        late = httpx.post(srv.http + "/v1/grasp", files=files, timeout=10).status_code
-    except httpx.TransportError:
-        late = "refused"
-    assert late in (503, "refused")
-    assert srv.proc.wait(timeout=30) == 0
-    time.sleep(0.1)
-    # One structured access line per request, each with its own request id.
-    access = [json.loads(ln) for ln in srv.stderr if ln.startswith("{")]
-    ok = [a for a in access if a["method"] in ("POST /v1/grasp", "Detect") and a["status"] in (200, "OK")]
-    assert len(ok) == n_http + n_grpc
-    assert len({a["request_id"] for a in ok}) == len(ok)
+        rgb, depth = scene()
+        files = {"rgb": ("r.png", png(rgb)), "depth": ("d.png", png(depth))}
+        raw_rgb = pb.RawImage(data=rgb.tobytes(), height=480, width=640, channels=3, dtype=pb.DTYPE_UINT8)
+        raw_depth = pb.RawImage(data=depth.tobytes(), height=480, width=640, channels=1, dtype=pb.DTYPE_UINT16)
+        raw_req = pb.DetectRequest(rgb=pb.Image(raw=raw_rgb), depth=pb.Image(raw=raw_depth))
+        n_http, n_grpc = 24, 8
+        channel = grpc.insecure_channel(srv.grpc_addr, options=[("grpc.max_send_message_length", 16 << 20)])
+        stub = pb_grpc.GraspDetectorStub(channel)
+        grpc.channel_ready_future(channel).result(timeout=10)
+
+        def http_call() -> tuple[object, float]:
+            try:
+                return httpx.post(srv.http + "/v1/grasp", files=files, timeout=60).status_code, time.monotonic()
+            except httpx.HTTPError as exc:
+                return exc, time.monotonic()
+
+        def grpc_call() -> tuple[object, float]:
+            try:
+                return len(stub.Detect(raw_req, timeout=60).grasps), time.monotonic()
+            except grpc.RpcError as exc:
+                return exc, time.monotonic()
+
+        with ThreadPoolExecutor(n_http + n_grpc) as pool:
+            futs = [pool.submit(http_call) for _ in range(n_http)] + [pool.submit(grpc_call) for _ in range(n_grpc)]
+            # SIGTERM once every request is admitted (inside the pipeline or answered): what was sent but not yet
+            # read by the server is not admitted, and is allowed to be refused.
+            deadline = time.monotonic() + 30
+            while admitted(srv.http) < n_http + n_grpc:
+                assert time.monotonic() < deadline, "requests were never admitted"
+                time.sleep(0.01)
+            t_signal = time.monotonic()
+            srv.signal(signal.SIGTERM)
+            results = [f.result() for f in futs]
+        channel.close()
+        http_res, grpc_res = results[:n_http], results[n_http:]
+        assert [r for r, _ in http_res] == [200] * n_http, http_res
+        assert [r for r, _ in grpc_res] == [5] * n_grpc, grpc_res
+        assert any(t > t_signal for _, t in results), "nothing was still in flight at SIGTERM: the test proves nothing"
+        # New work is refused now (connection refused, or 503 while the listener closes).
+        try:
+            late = httpx.post(srv.http + "/v1/grasp", files=files, timeout=10).status_code
+        except httpx.TransportError:
+            late = "refused"
+        assert late in (503, "refused")
+        assert srv.wait(timeout=30) == 0  # and its stderr is read to the end
+        # One structured access line per request, each with its own request id.
+        access = [json.loads(ln) for ln in srv.stderr if ln.startswith("{")]
+        ok = [a for a in access if a["method"] in ("POST /v1/grasp", "Detect") and a["status"] in (200, "OK")]
+        assert len(ok) == n_http + n_grpc
+        assert len({a["request_id"] for a in ok}) == len(ok)
+    finally:
+        srv.kill()  # only if a failed assertion left it running
