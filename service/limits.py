@@ -8,7 +8,7 @@ larger bodies. :class:`BodyBudget` closes that:
 
 * a request with a body reserves ``max(Content-Length, floor_bytes)`` of ``budget_bytes`` before any
   of it is read, and keeps it until its answer is sent; one that does not fit gets 503 with
-  ``Retry-After`` at once, and its connection closed (its body is never read);
+  ``Retry-After`` at once (its body is never read: uvicorn discards it as it arrives);
 * a chunked body (no length) reserves ``floor_bytes`` and then what actually arrives; past the budget
   the request ends in 503;
 * the body must arrive within the request deadline (``request_timeout_ms``, counted from the first
@@ -127,9 +127,10 @@ class BodyBudget:
             (b"content-type", b"application/json"),
             (b"content-length", str(len(body)).encode()),
             (b"retry-after", str(self.retry_after_s).encode()),
-            # The body is left unread: closing is cheaper than reading it only to throw it away.
-            (b"connection", b"close"),
         ]
+        # No "Connection: close": closing with the body unread makes the kernel answer the client's next
+        # bytes with a reset, and a client still sending its body then never reads this 503. uvicorn drops
+        # the rest of the body as it arrives (nothing of it is held) and keeps the connection.
         await send({"type": "http.response.start", "status": 503, "headers": headers})
         await send({"type": "http.response.body", "body": body, "more_body": False})
 

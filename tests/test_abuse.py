@@ -163,7 +163,7 @@ def test_bodies_in_flight_are_bounded_and_the_excess_refused_at_once(
         try:
             status, headers, body = _answer(late)
             assert status == 503
-            assert headers["retry-after"] == "1" and headers["connection"] == "close"
+            assert headers["retry-after"] == "1"
             assert json.loads(body)["error"]["code"] == "overloaded"
         finally:
             late.close()
