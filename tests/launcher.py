@@ -53,6 +53,7 @@ class ServeProcess:
         log: Path | None = None,
         nice: int = 0,
         ready_timeout_s: float = 90.0,
+        cwd: Path = REPO,
     ) -> None:
         cmd = [sys.executable, "-m", "service.cli", "--host", HOST]
         cmd += ["--http-port", str(http_port), "--grpc-port", str(grpc_port)]
@@ -64,6 +65,7 @@ class ServeProcess:
         self.env = {**os.environ, **(env or {})}
         self.log = log
         self.nice = nice
+        self.cwd = cwd  # another checkout's service package, to measure a baseline (python -m imports from here)
         self.ready_timeout_s = ready_timeout_s
         self.stderr: list[str] = []
         self.returncode: int | None = None
@@ -91,7 +93,7 @@ class ServeProcess:
         nice = self.nice
         self.proc = subprocess.Popen(
             self.cmd,
-            cwd=REPO,
+            cwd=self.cwd,
             env=self.env,
             stdout=subprocess.PIPE,
             stderr=self._log_file or subprocess.PIPE,
