@@ -12,10 +12,15 @@ Rules:
   decoded, which would join soon) is 0: waiting then cannot fill the batch;
 * the queue is bounded: a full queue raises :class:`Overloaded` at once;
 * a request whose deadline passes while it waits is dropped (never run) and
-  gets :class:`DeadlineExceeded`;
+  gets :class:`DeadlineExceeded`; a caller waits at most until its deadline,
+  whatever the model does (a wedged session answers nobody, but holds nobody);
 * one batch is in flight at a time;
 * a future is set only if it is not done, so a cancelled caller is harmless;
 * an exception from the model fails every caller of that batch, and only them;
+* if the background task dies (a bug outside the per-batch ``try``), the
+  failure is logged, every queued caller gets :class:`InferenceError` at once,
+  new ones :class:`NotReady`, and :attr:`MicroBatcher.healthy` turns false
+  (readiness follows it); so does a batch that has run for ``stall_s``;
 * a request may name its own ``predict`` (the model it was preprocessed for):
   a batch only ever holds requests of one model, so a model reload swaps the
   model between batches, never inside one.
@@ -68,6 +73,7 @@ class _Item:
     future: asyncio.Future[BatchResult]
     predict: Predict
     enqueued: float = field(default_factory=time.monotonic)
+    taken: bool = False  # in a batch sent to the model
 
 
 class MicroBatcher:
@@ -80,6 +86,7 @@ class MicroBatcher:
         max_queue: int,
         metrics: Metrics | None = None,
         upstream: Callable[[], int] | None = None,
+        stall_s: float | None = None,
     ) -> None:
         if max_batch_size < 1 or max_queue < 1 or max_batch_delay_s < 0:
             raise ValueError("max_batch_size and max_queue must be >= 1 and max_batch_delay_s >= 0")
@@ -99,6 +106,11 @@ class MicroBatcher:
         self._inline_running = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self.batches_run = 0
+        self.stall_s = stall_s
+        #: ``time.monotonic()`` when the model started on the batch now running (``None``: idle)
+        self._running_since: float | None = None
+        #: why the background task ended, when it ended other than by close()
+        self.failure: BaseException | None = None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -107,25 +119,50 @@ class MicroBatcher:
             self._loop = asyncio.get_running_loop()
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
             self._task = self._loop.create_task(self._run(), name="micro-batcher")
+            self._task.add_done_callback(self._task_ended)
+
+    def _task_ended(self, task: asyncio.Task[None]) -> None:
+        if task.cancelled() or self._closing:
+            return
+        exc = task.exception() or RuntimeError("the batch task returned")
+        self.failure = exc
+        log.critical("the inference task died; failing %d queued requests", len(self._items), exc_info=exc)
+        err = InferenceError(f"inference stopped: {type(exc).__name__}")
+        while self._items:
+            self._fail(self._items.popleft(), err)
+        self._set_depth()
 
     async def close(self) -> None:
-        """Stop taking requests, fail what is still queued with :class:`NotReady`, stop the task."""
+        """Stop taking requests, fail what is still queued with :class:`NotReady`, stop the task.
+
+        Never waits for a batch that is running: a wedged model must not block the event loop (its thread
+        finishes, or not, on its own; its callers were answered at their deadlines).
+        """
         self._closing = True
         if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+            if not self._task.done():  # a dead one was logged when it died (_task_ended)
+                self._task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await self._task
             self._task = None
         while self._items:
             self._fail(self._items.popleft(), NotReady("the server is shutting down"))
         self._set_depth()
         if self._executor is not None:
-            self._executor.shutdown(wait=True)
+            self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = None
 
     @property
     def depth(self) -> int:
         return len(self._items)
+
+    @property
+    def healthy(self) -> bool:
+        """The task runs and no batch has been running for ``stall_s`` (readiness turns false otherwise)."""
+        if self._task is None or self._task.done():
+            return False
+        since = self._running_since
+        return self.stall_s is None or since is None or time.monotonic() - since < self.stall_s
 
     # ------------------------------------------------------------------ callers
 
@@ -136,7 +173,10 @@ class MicroBatcher:
         """
         if self._closing or self._task is None:
             raise NotReady("the server is shutting down")
-        if time.monotonic() >= deadline:
+        if self._task.done():
+            raise NotReady("inference has stopped (see the server log)")
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
             raise DeadlineExceeded("the request deadline passed before inference")
         if len(self._items) >= self.max_queue:
             raise Overloaded(f"inference queue is full ({self.max_queue} waiting); retry later")
@@ -146,7 +186,14 @@ class MicroBatcher:
         self._items.append(item)
         self._set_depth()
         self._wakeup.set()
-        return await item.future
+        try:
+            # At most until the deadline: a batch that never ends (a wedged session) must not hold its callers.
+            # On time-out wait_for cancels the future, which the task then skips or ignores.
+            return await asyncio.wait_for(item.future, remaining)
+        except TimeoutError:
+            if item.taken:
+                raise DeadlineExceeded("the request deadline passed before inference finished") from None
+            raise DeadlineExceeded("the request deadline passed while it was queued") from None
 
     def try_inline(
         self, x: npt.NDArray[np.float32], deadline: float, predict: Predict | None = None
@@ -163,7 +210,7 @@ class MicroBatcher:
             if self._items:  # queued meanwhile: they were first
                 return None
             self._inline_running = True
-            t0 = time.monotonic()
+            t0 = self._running_since = time.monotonic()
             try:
                 out = (predict or self._predict)(x[None])
             except Exception as exc:
@@ -173,6 +220,7 @@ class MicroBatcher:
             self.batches_run += 1
         finally:
             self._inline_running = False
+            self._running_since = None
             self._infer_lock.release()
             if self._loop is not None:
                 # Requests that queued meanwhile may now form a batch.
@@ -183,7 +231,11 @@ class MicroBatcher:
 
     def _locked_predict(self, predict: Predict, x: npt.NDArray[np.float32]) -> Outputs:
         with self._infer_lock:
-            return predict(x)
+            self._running_since = time.monotonic()
+            try:
+                return predict(x)
+            finally:
+                self._running_since = None
 
     # ------------------------------------------------------------------ the task
 
@@ -206,10 +258,10 @@ class MicroBatcher:
             if item.future.done():  # the caller was cancelled
                 continue
             if now >= item.deadline:
-                if self._metrics is not None:
-                    self._metrics.rejected.labels(DeadlineExceeded.reason).inc()
+                # (counted in grasp_rejected_requests_total by the server that answers it, as every error is)
                 self._fail(item, DeadlineExceeded("the request deadline passed while it was queued"))
                 continue
+            item.taken = True
             batch.append(item)
         self._set_depth()
         return batch

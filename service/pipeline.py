@@ -267,8 +267,10 @@ class Detector:
             max_queue=settings.max_queue + self._workers,
             metrics=self.metrics,
             upstream=lambda: self._upstream,
+            stall_s=settings.inference_stall_s,
         )
         self._ready = asyncio.Event()
+        self.warmup_error: BaseException | None = None
         self._draining = False
         self._warmup: asyncio.Task[None] | None = None
         self._set_model_info()
@@ -321,22 +323,30 @@ class Detector:
 
     @property
     def ready(self) -> bool:
-        return self._ready.is_set() and not self._draining
+        return self._ready.is_set() and not self._draining and self.batcher.healthy
 
     async def start(self) -> None:
         self.batcher.start()
         self._warmup = asyncio.get_running_loop().create_task(self._warm())
 
     async def wait_ready(self) -> None:
-        await self._ready.wait()
+        """Return once warm-up has ended, well or not (:attr:`ready` says which)."""
+        if self._warmup is not None:
+            await asyncio.wait({self._warmup})
 
     async def _warm(self) -> None:
         sizes = tuple(sorted({1, self.settings.max_batch_size}))
         s = self.runtime.spec
         loop = asyncio.get_running_loop()
-        for n in sizes:
-            x = np.zeros((n, s.channels, s.input_size, s.input_size), np.float32)
-            await loop.run_in_executor(self._pool, self.runtime.predict, x)
+        try:
+            for n in sizes:
+                x = np.zeros((n, s.channels, s.input_size, s.input_size), np.float32)
+                await loop.run_in_executor(self._pool, self.runtime.predict, x)
+        except Exception as exc:
+            # Readiness stays false; without this line nothing would say why.
+            self.warmup_error = exc
+            log.error("warm-up of %s %s failed, not ready: %r", self.card.name, self.card.version, exc, exc_info=exc)
+            return
         log.info("model %s %s warmed up at batch sizes %s", self.card.name, self.card.version, sizes)
         self._ready.set()
 
@@ -409,6 +419,8 @@ class Detector:
         if self._draining:
             raise NotReady("the server is shutting down")
         if not self._ready.is_set():
+            if self.warmup_error is not None:
+                raise NotReady("the model failed to warm up (see the server log)")
             raise NotReady("the model is still warming up")
         self.check_top_k(opts.top_k)
         self.admit()
@@ -423,9 +435,11 @@ class Detector:
         rt = self.runtime  # this request's model from start to end, whatever a reload does meanwhile
         self._upstream += 1
         try:
-            prep = await asyncio.get_running_loop().run_in_executor(
-                self._pool, self._prepare, rgb, depth, opts, deadline, rt
-            )
+            job = asyncio.get_running_loop().run_in_executor(self._pool, self._prepare, rgb, depth, opts, deadline, rt)
+            # At most until the deadline: the model may run inline in that thread (and a session can wedge).
+            prep = await asyncio.wait_for(job, max(0.0, deadline - time.monotonic()))
+        except TimeoutError:
+            raise DeadlineExceeded("the request deadline passed before decoding and inference finished") from None
         finally:
             self._upstream -= 1
         res = prep.result or await self.batcher.submit(prep.tensor, deadline, rt.predict)

@@ -104,7 +104,7 @@ class GraspServer:
                 self._http_task.result()
                 raise StartupError("the HTTP server stopped during start-up")
             await asyncio.sleep(0.01)
-        self._ready_task = asyncio.get_running_loop().create_task(self._mark_ready())
+        self._ready_task = asyncio.get_running_loop().create_task(self._follow_readiness())
         log.info(
             "serving %s %s: HTTP on %s:%d, gRPC on %s:%d",
             self.detector.card.name,
@@ -115,10 +115,21 @@ class GraspServer:
             self.grpc_port,
         )
 
-    async def _mark_ready(self) -> None:
+    async def _follow_readiness(self, interval_s: float = 0.5) -> None:
+        """gRPC health follows ``detector.ready`` (as ``/readyz`` does): warmed up, then any later change.
+
+        Readiness can turn false after start-up (the inference task died, a batch is stalled) and back.
+        """
         await self.detector.wait_ready()
-        if self._health is not None and self.detector.ready:
-            await set_serving(self._health, True)
+        serving: bool | None = None
+        while True:
+            ready = self.detector.ready
+            if ready != serving and self._health is not None:
+                await set_serving(self._health, ready)
+                if serving is not None or not ready:
+                    log.warning("readiness is now %s", "true" if ready else "false")
+                serving = ready
+            await asyncio.sleep(interval_s)
 
     async def stop(self) -> None:
         """Stop taking new work, let in-flight requests finish within ``shutdown_grace_s``, release everything."""

@@ -36,6 +36,12 @@ class Settings(BaseSettings):
         description="requests waiting (for a decode thread or for inference); past it, new ones are refused at once",
     )
     request_timeout_ms: float = Field(default=2000.0, gt=0, description="per-request deadline, from arrival")
+    inference_stall_s: float = Field(
+        default=10.0,
+        gt=0,
+        description="a batch still running after this long marks the server not ready (a wedged session), "
+        "until it ends",
+    )
     retry_after_s: int = Field(default=1, ge=0, description="Retry-After sent with 503")
 
     intra_op_threads: int = Field(default=0, ge=0, description="onnxruntime intra-op threads; 0 = the machine's cores")

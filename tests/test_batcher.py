@@ -1,10 +1,16 @@
-"""MicroBatcher rules, with a plain fake model (a function) on a real event loop."""
+"""MicroBatcher rules, with a plain fake model (a function) on a real event loop.
+
+Steps are ordered by events (the model was entered, the queue holds n items), not by sleeping and hoping;
+the few time bounds are the rules' own (a delay, a deadline) with generous slack for a loaded machine.
+"""
 
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -15,16 +21,23 @@ from service.metrics import Metrics
 
 
 class FakeModel:
-    """Echoes each sample's first value as output ``"grasp"``; optional delay, gate and poison value."""
+    """Echoes each sample's first value as output ``"grasp"``; optional delay, gate and poison value.
+
+    :attr:`entered` is set when a batch reaches the model; :attr:`called_at` records when.
+    """
 
     def __init__(self, delay: float = 0.0, poison: float | None = None) -> None:
         self.delay = delay
         self.poison = poison
         self.batches: list[list[float]] = []
+        self.called_at: list[float] = []
         self.gate = threading.Event()
         self.gate.set()
+        self.entered = threading.Event()
 
     def __call__(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        self.called_at.append(time.monotonic())
+        self.entered.set()
         self.gate.wait(10)
         if self.delay:
             time.sleep(self.delay)
@@ -41,6 +54,14 @@ def sample(v: float) -> np.ndarray:
 
 def far() -> float:
     return time.monotonic() + 10
+
+
+async def until(cond: Callable[[], bool], what: str, timeout_s: float = 10.0) -> None:
+    """Let the loop run until ``cond()`` holds (generous bound: only a hang reaches it)."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        await asyncio.sleep(0.001)
 
 
 async def make(model: FakeModel, **kw: object) -> MicroBatcher:
@@ -67,16 +88,17 @@ def test_results_reach_the_right_callers_and_share_batches() -> None:
 def test_delay_counts_from_the_oldest_request() -> None:
     async def main() -> None:
         model = FakeModel()
-        b = await make(model, max_batch_delay_s=0.3)
-        t0 = time.monotonic()
+        b = await make(model, max_batch_delay_s=2.0)
         first = asyncio.ensure_future(b.submit(sample(1), far()))
-        await asyncio.sleep(0.2)
-        # Arrives 200 ms after the first: the batch leaves ~300 ms after the *first* (500 ms if counted from it).
+        await until(lambda: b.depth == 1, "the first request queued")
+        t_first = time.monotonic()
+        await asyncio.sleep(1.0)
+        # Arrives ~1 s after the first: the batch leaves 2 s after the *first* (3 s if counted from this one).
         second = asyncio.ensure_future(b.submit(sample(2), far()))
         await asyncio.gather(first, second)
-        elapsed = time.monotonic() - t0
         assert model.batches == [[1.0, 2.0]]
-        assert 0.29 <= elapsed < 0.45, elapsed
+        waited = model.called_at[0] - t_first
+        assert 2.0 - 0.01 <= waited < 2.9, waited  # never early; late only by the loop's lag
         await b.close()
 
     asyncio.run(main())
@@ -100,15 +122,14 @@ def test_full_queue_rejects_at_once_and_one_batch_in_flight() -> None:
         metrics = Metrics()
         b = await make(model, max_batch_size=2, max_batch_delay_s=0.0, max_queue=3, metrics=metrics)
         running = asyncio.ensure_future(b.submit(sample(0), far()))
-        await asyncio.sleep(0.05)  # sample 0 is now in flight, blocked on the gate
+        await until(model.entered.is_set, "sample 0 in flight, blocked on the gate")
         queued = [asyncio.ensure_future(b.submit(sample(i), far())) for i in (1, 2, 3)]
-        await asyncio.sleep(0.05)
-        assert b.depth == 3
+        await until(lambda: b.depth == 3, "three queued")
         assert metrics.queue_depth._value.get() == 3
-        t0 = time.monotonic()
+        # At once: the refusal comes from submit's first step, before it ever suspends.
+        refused = b.submit(sample(9), far())
         with pytest.raises(Overloaded):
-            await b.submit(sample(9), far())
-        assert time.monotonic() - t0 < 0.05
+            refused.send(None)
         model.gate.set()
         await asyncio.gather(running, *queued)
         # One batch at a time: the three queued ones ran after the first, in batches of at most 2.
@@ -124,14 +145,15 @@ def test_expired_request_is_dropped_not_run() -> None:
         model.gate.clear()
         b = await make(model, max_batch_delay_s=0.0)
         running = asyncio.ensure_future(b.submit(sample(0), far()))
-        await asyncio.sleep(0.05)
-        doomed = asyncio.ensure_future(b.submit(sample(1), time.monotonic() + 0.05))
+        await until(model.entered.is_set, "sample 0 in flight")
+        doomed = asyncio.ensure_future(b.submit(sample(1), time.monotonic() + 0.2))
         alive = asyncio.ensure_future(b.submit(sample(2), far()))
-        await asyncio.sleep(0.15)
+        # Its answer comes at its deadline, while the model is still blocked: nobody waits past theirs.
+        with pytest.raises(DeadlineExceeded, match="while it was queued"):
+            await doomed
+        assert not running.done() and not alive.done()
         model.gate.set()
         await running
-        with pytest.raises(DeadlineExceeded):
-            await doomed
         assert (await alive).outputs["grasp"][0] == 20.0
         assert 1.0 not in [v for bt in model.batches for v in bt]
         with pytest.raises(DeadlineExceeded):
@@ -156,19 +178,23 @@ def test_inference_error_fails_that_batch_only() -> None:
 
 def test_cancelled_caller_is_harmless() -> None:
     async def main() -> None:
-        model = FakeModel(delay=0.05)
+        model = FakeModel()
+        model.gate.clear()
         b = await make(model, max_batch_size=4, max_batch_delay_s=0.02)
         quitter = asyncio.ensure_future(b.submit(sample(1), far()))
         stayer = asyncio.ensure_future(b.submit(sample(2), far()))
-        await asyncio.sleep(0.03)  # both are in the batch now, inference running
+        await until(model.entered.is_set, "both in one batch, inference running")
         quitter.cancel()
+        model.gate.set()
         assert (await stayer).outputs["grasp"][0] == 20.0
+        assert model.batches == [[1.0, 2.0]]
         # Cancelled while still queued: never run.
         model.gate.clear()
+        model.entered.clear()
         blocker = asyncio.ensure_future(b.submit(sample(3), far()))
-        await asyncio.sleep(0.05)
+        await until(model.entered.is_set, "the blocker in flight")
         queued = asyncio.ensure_future(b.submit(sample(4), far()))
-        await asyncio.sleep(0.01)
+        await until(lambda: b.depth == 1, "one queued")
         queued.cancel()
         model.gate.set()
         await blocker
@@ -185,17 +211,32 @@ def test_close_fails_queued_requests_and_refuses_new_ones() -> None:
         model.gate.clear()
         b = await make(model, max_batch_delay_s=0.0, max_batch_size=1)
         first = asyncio.ensure_future(b.submit(sample(1), far()))
-        await asyncio.sleep(0.05)
+        await until(model.entered.is_set, "the first in flight")
         waiting = asyncio.ensure_future(b.submit(sample(2), far()))
-        await asyncio.sleep(0.01)
-        model.gate.set()
-        await first
+        await until(lambda: b.depth == 1, "the second queued")
+        # The model is still blocked: close() must neither wait for it nor block the loop meanwhile.
+        ticks = 0
+
+        async def heartbeat() -> None:
+            nonlocal ticks
+            while True:
+                ticks += 1
+                await asyncio.sleep(0.01)
+
+        beat = asyncio.ensure_future(heartbeat())
+        t0 = time.monotonic()
         await b.close()
-        assert waiting.done()
-        if not waiting.cancelled() and waiting.exception() is not None:
-            assert isinstance(waiting.exception(), NotReady)
+        assert time.monotonic() - t0 < 5.0  # the gate would have held it 10 s
+        await asyncio.sleep(0.05)
+        assert ticks > 1
+        beat.cancel()
+        # Exactly: the queued one and the one in flight are both told the server is going away.
+        for fut in (waiting, first):
+            assert isinstance(fut.exception(), NotReady), fut
         with pytest.raises(NotReady):
             await b.submit(sample(3), far())
+        model.gate.set()
+        assert 2.0 not in [v for bt in model.batches for v in bt]
 
     asyncio.run(main())
 
@@ -210,11 +251,11 @@ def test_inline_fast_path_only_when_idle_and_requests_accumulate_behind_it() -> 
         assert res is not None and res.batch_size == 1 and res.outputs["grasp"][0] == 10.0
         # While an inline run holds the model, submitted requests wait and then go as one batch.
         model.gate.clear()
+        model.entered.clear()
         inline = loop.run_in_executor(None, b.try_inline, sample(2), far())
-        await asyncio.sleep(0.05)
+        await until(model.entered.is_set, "the inline run holding the model")
         queued = [asyncio.ensure_future(b.submit(sample(v), far())) for v in (3, 4, 5)]
-        await asyncio.sleep(0.05)
-        assert b.depth == 3
+        await until(lambda: b.depth == 3, "three queued behind it")
         # Busy (the model is held): the fast path declines instead of waiting.
         assert await loop.run_in_executor(None, b.try_inline, sample(6), far()) is None
         model.gate.set()
@@ -223,13 +264,60 @@ def test_inline_fast_path_only_when_idle_and_requests_accumulate_behind_it() -> 
         assert model.batches[-2:] == [[2.0], [3.0, 4.0, 5.0]]
         # Something queued: the fast path declines (queued requests go first).
         model.gate.clear()
+        model.entered.clear()
         held = asyncio.ensure_future(b.submit(sample(7), far()))
-        await asyncio.sleep(0.05)
+        await until(model.entered.is_set, "a batch in flight")
         waiting = asyncio.ensure_future(b.submit(sample(8), far()))
-        await asyncio.sleep(0.01)
+        await until(lambda: b.depth == 1, "one queued")
         assert await loop.run_in_executor(None, b.try_inline, sample(9), far()) is None
         model.gate.set()
         await asyncio.gather(held, waiting)
         await b.close()
 
     asyncio.run(main())
+
+
+# --------------------------------------------------------------------------- it cannot hang
+
+
+def test_a_wedged_model_holds_nobody_past_their_deadline_and_marks_the_batcher_stalled() -> None:
+    async def main() -> None:
+        model = FakeModel()
+        model.gate.clear()  # a session that never returns (until the test lets it)
+        b = await make(model, max_batch_size=1, max_batch_delay_s=0.0, stall_s=0.3)
+        assert b.healthy
+        t0 = time.monotonic()
+        running = asyncio.ensure_future(b.submit(sample(1), t0 + 0.5))
+        queued = asyncio.ensure_future(b.submit(sample(2), t0 + 0.5))
+        with pytest.raises(DeadlineExceeded, match="before inference finished"):
+            await running
+        with pytest.raises(DeadlineExceeded, match="while it was queued"):
+            await queued
+        assert time.monotonic() - t0 < 5.0  # the gate would have held them 10 s
+        await until(lambda: not b.healthy, "the stalled batch to mark the batcher unhealthy")
+        model.gate.set()
+        await until(lambda: b.healthy, "health back once the batch ended")
+        assert (await b.submit(sample(3), far())).outputs["grasp"][0] == 30.0
+        await b.close()
+
+    asyncio.run(main())
+
+
+def test_a_dead_batch_task_fails_its_callers_logs_and_turns_unhealthy(caplog: pytest.LogCaptureFixture) -> None:
+    def broken_upstream() -> int:
+        raise ZeroDivisionError("a bug outside the batch's try")
+
+    async def main() -> None:
+        b = await make(FakeModel(), max_batch_delay_s=1.0, upstream=broken_upstream)
+        with pytest.raises(InferenceError, match="inference stopped: ZeroDivisionError"):
+            # Without the task's watcher this waited for ever: the deadline is far, nothing would answer.
+            await asyncio.wait_for(b.submit(sample(1), far()), 5.0)
+        assert not b.healthy
+        assert isinstance(b.failure, ZeroDivisionError)
+        with pytest.raises(NotReady, match="inference has stopped"):
+            await b.submit(sample(2), far())
+        await b.close()
+
+    with caplog.at_level(logging.CRITICAL, logger="service.batcher"):
+        asyncio.run(main())
+    assert any("inference task died" in r.getMessage() and r.exc_info for r in caplog.records)

@@ -6,6 +6,7 @@ queue's state at each step is known, not guessed from timing.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -22,7 +23,7 @@ from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
 from service.runtime import OnnxRuntime
 from tests.service_harness import ServerThread, png, scene, server_settings
-from tests.tiny_model import LABELS, GatedRuntime, make_model
+from tests.tiny_model import LABELS, FailingRuntime, GatedRuntime, make_model
 
 MAX_QUEUE = 3
 
@@ -155,25 +156,53 @@ def test_deadline_passed_while_queued_is_504_and_deadline_exceeded(
         late_http = pool.submit(post, srv.http_url)
         late_grpc = pool.submit(detect, srv.grpc_target, 30.0)  # the client would wait: the server's deadline acts
         wait_for(lambda: batcher.depth == 2, "two queued requests")
-        time.sleep(0.9)  # past the 800 ms deadline
         runs_before = len(rt.batch_sizes)
+        # Every caller is answered at its own 800 ms deadline while the model is still held: the one whose
+        # batch is running as well (before, it waited for the model however long that took).
+        resp = late_http.result(timeout=20)
+        held = first.result(timeout=20)
+        with pytest.raises(grpc.RpcError) as info:
+            late_grpc.result(timeout=20)
+        assert rt.gate.is_set() is False
     finally:
         rt.gate.set()
-    assert first.result().status_code == 200  # already running: it finishes
-    resp = late_http.result()
     assert resp.status_code == 504, resp.text
     assert resp.json()["error"]["code"] == "deadline_exceeded"
-    with pytest.raises(grpc.RpcError) as info:
-        late_grpc.result()
+    assert "queued" in resp.json()["error"]["message"]
+    assert held.status_code == 504, held.text
+    assert "finished" in held.json()["error"]["message"]
     assert info.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
     assert "queued" in (info.value.details() or "")
-    assert len(rt.batch_sizes) == runs_before + 1  # only the held batch ran; the expired ones were dropped
+    wait_for(lambda: len(rt.batch_sizes) == runs_before + 1, "the held batch to end")
+    assert batcher.depth == 0  # the expired ones were dropped, never run
+    post_after = post(srv.http_url)
+    assert post_after.status_code == 200
+    assert len(rt.batch_sizes) == runs_before + 2  # the held batch and this one: nothing expired ran
     fams = {f.name: f for f in text_string_to_metric_families(httpx.get(srv.http_url + "/metrics").text)}
     rejected = {
         s.labels["reason"]: s.value for s in fams["grasp_rejected_requests"].samples if s.name.endswith("_total")
     }
-    assert rejected["deadline"] >= 2
+    assert rejected["deadline"] == 3  # counted once each (the batcher counted queued ones a second time)
     assert httpx.get(srv.http_url + "/readyz").json() == {"ready": True}
+
+
+def test_a_stalled_batch_turns_readiness_false_until_it_ends(model_path: Path, pool: ThreadPoolExecutor) -> None:
+    with _serve(model_path, max_batch_delay_ms=0, request_timeout_ms=500, inference_stall_s=0.5) as srv:
+        rt: GatedRuntime = srv.server.runtime  # type: ignore[assignment]
+        with grpc.insecure_channel(srv.grpc_target) as ch:
+            check = health_pb2_grpc.HealthStub(ch).Check
+            serving = health_pb2.HealthCheckResponse.SERVING
+            wait_for(lambda: check(health_pb2.HealthCheckRequest(), timeout=5).status == serving, "SERVING")
+            first = hold_one_batch(srv, pool)
+            try:
+                assert first.result(timeout=20).status_code == 504  # its deadline, not the model's pace
+                wait_for(lambda: httpx.get(srv.http_url + "/readyz").status_code == 503, "/readyz 503")
+                wait_for(lambda: check(health_pb2.HealthCheckRequest(), timeout=5).status != serving, "NOT_SERVING")
+            finally:
+                rt.gate.set()
+            wait_for(lambda: httpx.get(srv.http_url + "/readyz").status_code == 200, "/readyz 200 again")
+            wait_for(lambda: check(health_pb2.HealthCheckRequest(), timeout=5).status == serving, "SERVING again")
+        assert post(srv.http_url).status_code == 200
 
 
 def test_not_ready_until_warmed_up(model_path: Path) -> None:
@@ -200,3 +229,17 @@ def test_not_ready_until_warmed_up(model_path: Path) -> None:
                 "gRPC health SERVING",
             )
         assert post(srv.http_url).status_code == 200
+
+
+def test_a_failed_warm_up_is_logged_and_keeps_the_server_unready(
+    model_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    settings = server_settings()
+    broken = FailingRuntime(OnnxRuntime(model_path, settings), threshold=1e9)  # every batch fails
+    with caplog.at_level(logging.ERROR, logger="service.pipeline"), ServerThread(settings, broken, False) as srv:
+        wait_for(lambda: any("warm-up" in r.getMessage() for r in caplog.records), "the warm-up failure logged")
+        record = next(r for r in caplog.records if "warm-up" in r.getMessage())
+        assert "injected inference failure" in record.getMessage() and record.exc_info
+        assert httpx.get(srv.http_url + "/readyz").status_code == 503
+        resp = post(srv.http_url)
+        assert resp.status_code == 503 and "failed to warm up" in resp.json()["error"]["message"]
