@@ -171,6 +171,13 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
         except asyncio.CancelledError:
             code = grpc.StatusCode.CANCELLED
             raise
+        except Exception:
+            # The server's own fault: INTERNAL in the metrics and the log, as HTTP's 500 (grpc would say
+            # UNKNOWN with the exception's text, and the access line OK).
+            code = grpc.StatusCode.INTERNAL
+            log.exception("Detect %s failed", rid)
+            await context.abort(code, "internal server error")
+            raise AssertionError("unreachable: abort raises") from None
         finally:
             self._observe("Detect", code, t0, rid)
 
@@ -255,6 +262,10 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
         except asyncio.CancelledError:
             code = grpc.StatusCode.CANCELLED
             raise
+        except Exception:
+            code = grpc.StatusCode.INTERNAL
+            log.exception("StreamDetect %s failed", rid)
+            await context.abort(code, "internal server error")
         finally:
             read_task.cancel()
             while not tasks.empty():
@@ -274,6 +285,12 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
             return await self._run(req, context, skipped)
         except ServiceError as exc:
             code = exc.grpc_code
+            raise
+        except asyncio.CancelledError:
+            code = grpc.StatusCode.CANCELLED
+            raise
+        except Exception:
+            code = grpc.StatusCode.INTERNAL
             raise
         finally:
             self.metrics.request_duration.labels("grpc", "StreamDetect.frame", code.name).observe(

@@ -235,6 +235,7 @@ def test_freshest_mode_skips_stale_frames(stub, frame, server: ServerThread) -> 
 
 def test_client_cancelling_a_stream_is_harmless(stub, frame, server: ServerThread) -> None:
     stop = threading.Event()
+    rt: GatedRuntime = server.server.runtime  # type: ignore[assignment]
 
     def endless() -> Iterator[pb.DetectRequest]:
         i = 0
@@ -246,18 +247,26 @@ def test_client_cancelling_a_stream_is_harmless(stub, frame, server: ServerThrea
     responses = stub.StreamDetect(endless(), timeout=30)
     got = [next(responses).sequence for _ in range(3)]
     assert got == [0, 1, 2]
-    responses.cancel()
-    stop.set()
-    with pytest.raises(grpc.RpcError) as info:
-        next(responses)
-    assert info.value.code() == grpc.StatusCode.CANCELLED
-    hist = server.server.metrics.request_duration
-    deadline = time.monotonic() + 5
-    while time.monotonic() < deadline:
-        if hist.labels("grpc", "StreamDetect", "CANCELLED")._sum.get() > 0:
-            break
-        time.sleep(0.02)
-    assert hist.labels("grpc", "StreamDetect", "CANCELLED")._sum.get() > 0
+    # Cancel with a frame held in the model. Cancelled between frames, grpc.aio may show the server a plain
+    # end of the request stream first; the handler then finishes normally and reports OK (1 run in 10 here).
+    rt.gate.clear()
+    rt.entered.clear()
+    try:
+        assert rt.entered.wait(10), "no frame reached the model"
+        responses.cancel()
+        with pytest.raises(grpc.RpcError) as info:
+            next(responses)
+        assert info.value.code() == grpc.StatusCode.CANCELLED
+        hist = server.server.metrics.request_duration
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            if hist.labels("grpc", "StreamDetect", "CANCELLED")._sum.get() > 0:
+                break
+            time.sleep(0.02)
+        assert hist.labels("grpc", "StreamDetect", "CANCELLED")._sum.get() > 0
+    finally:
+        rt.gate.set()
+        stop.set()
     assert len(stub.Detect(raw_request(*frame), timeout=10).grasps) == 5
 
 
@@ -277,3 +286,36 @@ def test_health_and_reflection(channel) -> None:
         assert resp.status == health_pb2.HealthCheckResponse.SERVING
     services = ProtoReflectionDescriptorDatabase(channel).get_services()
     assert "grasp.v1.GraspDetector" in services and "grpc.health.v1.Health" in services
+
+
+class OutputsWithoutGrasp:
+    """A plain fake runtime whose outputs lack "grasp": ranking fails with a KeyError, a fault of the server."""
+
+    def __init__(self, inner: OnnxRuntime) -> None:
+        self.card, self.spec = inner.card, inner.spec
+        self.inner = inner
+
+    def predict(self, batch: np.ndarray) -> dict[str, np.ndarray]:
+        return {"not_grasp": self.inner.predict(batch)["grasp"]}
+
+
+def test_a_server_fault_is_internal_in_the_answer_and_the_metrics(model_path: Path, frame) -> None:
+    settings = server_settings()
+    with ServerThread(settings, OutputsWithoutGrasp(OnnxRuntime(model_path, settings))) as srv:  # type: ignore[arg-type]
+        with grpc.insecure_channel(srv.grpc_target, options=[("grpc.max_send_message_length", MSG)]) as ch:
+            stub = pb_grpc.GraspDetectorStub(ch)
+            with pytest.raises(grpc.RpcError) as info:
+                stub.Detect(raw_request(*frame), timeout=30)
+            assert info.value.code() == grpc.StatusCode.INTERNAL
+            assert info.value.details() == "internal server error"  # no exception text leaks out
+            with pytest.raises(grpc.RpcError) as info:
+                list(stub.StreamDetect(iter([raw_request(*frame, sequence=1)]), timeout=30))
+            assert info.value.code() == grpc.StatusCode.INTERNAL
+        hist = srv.server.metrics.request_duration
+        for method in ("Detect", "StreamDetect", "StreamDetect.frame"):
+            # The handler records its line as it exits, which may be just after the client saw the status.
+            deadline = time.monotonic() + 10
+            while hist.labels("grpc", method, "INTERNAL")._sum.get() == 0 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert hist.labels("grpc", method, "INTERNAL")._sum.get() > 0, method
+            assert hist.labels("grpc", method, "OK")._sum.get() == 0, method
