@@ -38,16 +38,23 @@ def epochs_logged(out: Path) -> list[dict[str, float]]:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
+def checkpoint_epoch(path: Path) -> int | None:
+    """The epoch of a complete checkpoint at ``path`` (written atomically), or ``None`` while there is none."""
+    if not path.exists():
+        return None
+    return int(read_checkpoint(path)["epoch"])
+
+
 def test_killed_mid_epoch_resumes_and_loses_only_that_epoch(tmp_path: Path) -> None:
     straight, killed = tmp_path / "straight", tmp_path / "killed"
     assert train("--out", str(straight)).wait(timeout=300) == 0
     proc = train("--out", str(killed))
     deadline = time.monotonic() + 300
-    while not epochs_logged(killed):
+    # Inside epoch 2 by the run's own outputs, not by a guess of how long an epoch takes on a loaded machine:
+    # epoch 1 is logged and its last.pt (written after the log line) is in place, epoch 2 is not logged.
+    while not (epochs_logged(killed) and checkpoint_epoch(killed / "last.pt") == 1):
         assert proc.poll() is None and time.monotonic() < deadline, "epoch 1 never finished"
         time.sleep(0.02)
-    epoch_s = epochs_logged(killed)[0]["seconds"]
-    time.sleep(0.4 * epoch_s)  # well inside epoch 2
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert [e["epoch"] for e in epochs_logged(killed)] == [1], "the kill did not land in epoch 2"
