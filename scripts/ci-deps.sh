@@ -8,9 +8,23 @@
 #   chromium        headless browser of tests/test_demo_browser.py (the demo page), driven through
 #   chromedriver    chromium-driver by Selenium; fonts-liberation so its screenshots have legible text
 #
-# Without root or apt-get it says what is missing and exits 0: the tests that need a missing tool
-# then skip, naming it.
+# Without root or apt-get, or when apt-get fails, it says what is missing and exits 0: the tests that
+# need a missing tool then skip, naming it. Under CI (CI set) it exits 1 instead: those tests would fail
+# there anyway (tests/ci.py), and the cause is this script's message, not theirs.
 set -euo pipefail
+
+ci=0
+case "${CI:-}" in "" | 0 | false | FALSE | False | no) ;; *) ci=1 ;; esac
+
+# Say what is missing and stop: exit 1 under CI, 0 elsewhere.
+give_up() {
+    if [ "$ci" -eq 1 ]; then
+        echo "ci-deps: $1; CI is set, so this fails the run" >&2
+        exit 1
+    fi
+    echo "ci-deps: $1; tests that need them will skip" >&2
+    exit 0
+}
 
 declare -A package_of=([nginx]=nginx [envsubst]=gettext-base [docker-compose]=docker-compose
     [chromium]=chromium [chromedriver]=chromium-driver)
@@ -28,8 +42,7 @@ if [ ${#missing[@]} -eq 0 ]; then
 fi
 
 if [ "$(id -u)" -ne 0 ] || ! command -v apt-get >/dev/null 2>&1; then
-    echo "ci-deps: missing ${missing[*]} (install them with apt-get as root); tests that need them will skip" >&2
-    exit 0
+    give_up "missing ${missing[*]} (install them with apt-get as root)"
 fi
 
 echo "ci-deps: installing ${missing[*]}" >&2
@@ -42,13 +55,12 @@ if [ ! -e "$policy" ]; then
     chmod +x "$policy"
     trap 'rm -f "$policy"' EXIT
 fi
-# A registry that does not answer must not fail the whole suite: the tests that need a package skip,
-# naming it, and this says so here.
+# A registry that does not answer must not fail a developer's run (the tests that need a package skip,
+# naming it); under CI it must.
 if ! apt-get update -qq; then
-    echo "ci-deps: apt-get update failed; tests that need ${missing[*]} will skip" >&2
-    exit 0
+    give_up "apt-get update failed, so ${missing[*]} could not be installed"
 fi
 # --no-install-recommends: docker-compose would otherwise pull in the whole Docker engine.
 if ! apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null; then
-    echo "ci-deps: could not install ${missing[*]}; tests that need them will skip" >&2
+    give_up "could not install ${missing[*]}"
 fi

@@ -1,10 +1,12 @@
-"""Shared fixtures: where the real data lives, and skips (with the reason) where it is absent."""
+"""Shared fixtures: where the real data lives, and skips (with the reason) where it is absent (fails under CI)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+
+from tests.ci import skip_or_fail
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
@@ -15,12 +17,12 @@ JACQUARD = SHARED_DATA / "jacquard"
 @pytest.fixture(scope="session")
 def cornell_root() -> Path:
     if not (CORNELL / "01").is_dir():
-        pytest.skip(f"real Cornell data not found at {CORNELL}")
+        skip_or_fail(f"real Cornell data not found at {CORNELL}")
     return CORNELL
 
 
 @pytest.fixture(scope="session")
 def jacquard_root() -> Path:
     if not (JACQUARD / "Samples").is_dir():
-        pytest.skip(f"real Jacquard data not found at {JACQUARD}")
+        skip_or_fail(f"real Jacquard data not found at {JACQUARD}")
     return JACQUARD

@@ -5,7 +5,7 @@ the page uploads a real Cornell pair, draws the grasps, lists them, and must
 show what the API answers, errors included. The screenshot is kept under
 ``$GRASP_TEST_ARTIFACTS`` (default ``build/test-artifacts/``) and its path
 printed. ``scripts/ci-deps.sh`` installs the browser; where it cannot start,
-these tests skip and say why.
+these tests skip and say why (under CI they fail: tests/ci.py).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import pytest
 from service.demo import install_demo
 from service.draw import OPENING_COLOUR, PLATE_COLOUR
 from service.runtime import OnnxRuntime
+from tests.ci import skip_or_fail
 from tests.conftest import REPO
 from tests.service_harness import ServerThread, server_settings
 from tests.tiny_model import LABELS, make_model
@@ -61,13 +62,13 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerThread]:
 def browser() -> Iterator[Any]:
     for what, path in (("chromium", CHROMIUM), ("chromedriver", CHROMEDRIVER)):
         if not (os.path.isfile(path) and os.access(path, os.X_OK)):
-            pytest.skip(f"{what} not found at {path} (scripts/ci-deps.sh installs chromium and chromium-driver)")
+            skip_or_fail(f"{what} not found at {path} (scripts/ci-deps.sh installs chromium and chromium-driver)")
     try:
         from selenium import webdriver
         from selenium.common.exceptions import WebDriverException
         from selenium.webdriver.chrome.service import Service
     except ImportError as exc:
-        pytest.skip(f"selenium is not installed ({exc}); it is in the dev extra")
+        skip_or_fail(f"selenium is not installed ({exc}); it is in the dev extra")
     profile = tempfile.mkdtemp(prefix="grasp-chromium-")
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
@@ -78,7 +79,7 @@ def browser() -> Iterator[Any]:
         driver = webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=options)
     except WebDriverException as exc:
         shutil.rmtree(profile, ignore_errors=True)
-        pytest.skip(f"headless chromium did not start: {exc.msg or exc}".strip())
+        skip_or_fail(f"headless chromium did not start: {exc.msg or exc}".strip())
     driver.set_page_load_timeout(30)
     try:
         yield driver

@@ -5,7 +5,7 @@ through it over HTTP and gRPC, one replica killed mid-test.
 
 No Docker engine is needed (or used). nginx, envsubst and docker-compose come from Debian via
 scripts/ci-deps.sh (``make test`` runs it); a test that needs one of them skips, naming it, only where
-it could not be installed.
+it could not be installed (and fails under CI: tests/ci.py).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from typing import Any
 import pytest
 import yaml
 
+from tests.ci import skip_or_fail
 from tests.tiny_model import make_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,7 +55,7 @@ def _tool(name: str) -> str:
         return str(beside)
     found = shutil.which(name) or (f"/usr/sbin/{name}" if Path(f"/usr/sbin/{name}").is_file() else None)
     if found is None:
-        pytest.skip(f"{name} is not installed (scripts/ci-deps.sh installs it from Debian as root)")
+        skip_or_fail(f"{name} is not installed (scripts/ci-deps.sh installs it from Debian as root)")
     return found
 
 
