@@ -11,7 +11,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from service.decode import HEADS
+from service.decode import DENSE_MIN_QUALITY, DENSE_NMS_RADIUS, HEADS
 from service.preprocess import PreprocessSpec
 
 CARD_FORMAT = "grasp-model-card/1"
@@ -33,6 +33,16 @@ class OnnxInfo(BaseModel):
     sha256: str | None = None
 
 
+class DenseDecoding(BaseModel):
+    """How the service decodes a ``dense`` head's maps into grasps (:func:`service.decode.dense_peaks`)."""
+
+    # A misspelt key would otherwise be dropped silently and the defaults used.
+    model_config = ConfigDict(extra="forbid")
+
+    nms_radius: int = Field(default=DENSE_NMS_RADIUS, ge=0, description="peak neighbourhood and NMS radius, map px")
+    min_quality: float = Field(default=DENSE_MIN_QUALITY, ge=0.0, le=1.0, description="weakest peak kept")
+
+
 class ModelCard(BaseModel):
     model_config = ConfigDict(extra="allow")
 
@@ -42,7 +52,11 @@ class ModelCard(BaseModel):
     description: str = ""
     backbone: str
     head: str
+    #: multigrasp: the S of the S x S cells; dense (optional): the side M of the square maps
     grid: int | None = None
+    #: "optional": the model also serves RGB alone (its depth channel then empty); "required": depth must be sent
+    depth: Literal["required", "optional"] = "required"
+    dense: DenseDecoding | None = None
     categories: list[str] = Field(default_factory=list)
     preprocess: dict[str, Any]
     onnx: OnnxInfo
@@ -54,11 +68,21 @@ class ModelCard(BaseModel):
     def spec(self) -> PreprocessSpec:
         return PreprocessSpec.from_dict(self.preprocess)
 
+    def decode_options(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`service.decode.decode_grasps` for this card's head."""
+        if self.head != "dense":
+            return {}
+        return (self.dense or DenseDecoding()).model_dump()
+
     def check(self) -> ModelCard:
         if self.head not in HEADS:
             raise CardError(f"card head {self.head!r} is not one of {HEADS}")
         if self.head == "multigrasp" and not self.grid:
             raise CardError("a multigrasp card needs a grid size")
+        if self.grid is not None and self.grid < 1:
+            raise CardError(f"card grid must be a positive size, got {self.grid}")
+        if self.dense is not None and self.head != "dense":
+            raise CardError(f"card has a 'dense' entry but its head is {self.head!r}")
         if bool(self.categories) != bool(self.onnx.class_output):
             raise CardError("categories and onnx.class_output must be given together")
         try:

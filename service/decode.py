@@ -9,6 +9,12 @@ Output conventions of the models (the ONNX outputs carry the same names):
   with the grasp centre at ``((j + dx) / S, (i + dy) / S)`` of the input side
   (``dx, dy`` in ``[0, 1]`` put the grasp in its own cell), ``h, w`` fractions of
   the input side, ``sigmoid(logit)`` the probability that the cell holds a good grasp.
+* ``grasp`` for head ``dense``: ``(N, 5, M, M)`` channels-first maps; per map pixel
+  ``(i, j)``: ``[quality, cos 2t, sin 2t, w, h]``, quality in ``[0, 1]`` (the sigmoid is
+  inside the graph), ``w, h`` fractions of the input side. Pixel ``(i, j)`` sits at the
+  input pixel centre ``((j + 0.5) s - 0.5, (i + 0.5) s - 0.5)``, stride ``s = input / M``.
+  Decoded by local maxima of the quality map with non-maximum suppression
+  (:func:`dense_peaks`).
 * ``class_logits`` (optional): ``(N, C)``.
 
 Decoded grasps are ``(K, 5)`` ``[x, y, theta, h, w]`` in network-input pixels
@@ -17,13 +23,19 @@ Decoded grasps are ``(K, 5)`` ``[x, y, theta, h, w]`` in network-input pixels
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 
 from service.geometry import FloatArray, decode_angle
 
-HEADS = ("direct", "multigrasp")
+HEADS = ("direct", "multigrasp", "dense")
 GRASP_VALUES = 6
+DENSE_MAPS = 5
+#: Defaults of the card's ``dense`` entry (:class:`service.card.DenseDecoding`).
+DENSE_NMS_RADIUS = 2
+DENSE_MIN_QUALITY = 0.0
 
 
 def sigmoid(x: npt.ArrayLike) -> FloatArray:
@@ -46,13 +58,23 @@ def _values_to_params(v: FloatArray, cx: FloatArray, cy: FloatArray, input_size:
 
 
 def decode_grasps(
-    head: str, grasp_out: npt.ArrayLike, input_size: int, top_k: int | None = None
+    head: str,
+    grasp_out: npt.ArrayLike,
+    input_size: int,
+    top_k: int | None = None,
+    *,
+    nms_radius: int = DENSE_NMS_RADIUS,
+    min_quality: float = DENSE_MIN_QUALITY,
 ) -> tuple[FloatArray, FloatArray]:
     """One sample's ``grasp`` output -> ``(params (K, 5), scores (K,))`` in input pixels, best first.
 
     ``direct`` gives one grasp with score 1.0 (the head has no confidence);
-    ``multigrasp`` gives one grasp per cell, scored by its heatmap probability.
+    ``multigrasp`` gives one grasp per cell, scored by its heatmap probability;
+    ``dense`` one grasp per quality peak (:func:`dense_peaks`; ``nms_radius`` and
+    ``min_quality`` apply to it only), possibly none (``K = 0``).
     """
+    if head == "dense":
+        return decode_dense(grasp_out, input_size, top_k, nms_radius=nms_radius, min_quality=min_quality)
     g = np.asarray(grasp_out, dtype=np.float64)
     if head == "direct":
         if g.shape != (GRASP_VALUES,):
@@ -73,6 +95,147 @@ def decode_grasps(
             order = order[:top_k]
         return params[order], scores[order]
     raise ValueError(f"unknown head {head!r}; valid heads: {', '.join(HEADS)}")
+
+
+_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+def _shift(a: npt.NDArray[Any], di: int, dj: int, fill: Any) -> npt.NDArray[Any]:
+    """``out[i, j] = a[i + di, j + dj]``, ``fill`` outside the map."""
+    out = np.full_like(a, fill)
+    h, w = a.shape
+    out[max(0, -di) : h - max(0, di), max(0, -dj) : w - max(0, dj)] = a[
+        max(0, di) : h + min(0, di), max(0, dj) : w + min(0, dj)
+    ]
+    return out
+
+
+def _plateau_labels(q: FloatArray, valid: npt.NDArray[np.bool_]) -> npt.NDArray[np.intp]:
+    """``(H, W)`` labels: each valid pixel gets the raster index of the first pixel of its plateau
+    (8-connected pixels of exactly equal value); invalid pixels get ``H * W``."""
+    h, w = q.shape
+    big = np.intp(h * w)
+    labels = np.where(valid, np.arange(h * w, dtype=np.intp).reshape(h, w), big)
+    links = [
+        (di, dj, _shift(valid, di, dj, False) & (_shift(q, di, dj, np.nan) == q) & valid) for di, dj in _NEIGHBOURS
+    ]
+    links = [(di, dj, m) for di, dj, m in links if m.any()]
+    # Min-label propagation with pointer jumping (each round also follows labels to their own labels),
+    # so a long plateau converges in far fewer rounds than its length.
+    while links:
+        new = labels.copy()
+        for di, dj, link in links:
+            np.minimum(new, np.where(link, _shift(labels, di, dj, big), big), out=new)
+        flat = new.reshape(-1)
+        inside = flat < big
+        flat[inside] = flat[flat[inside]]
+        if np.array_equal(new, labels):
+            break
+        labels = new
+    return labels
+
+
+def _representatives(idx: npt.NDArray[np.intp], lab: npt.NDArray[np.intp], width: int) -> npt.NDArray[np.intp]:
+    """One raster index per plateau (``idx`` its pixels, ``lab`` their labels): the member nearest the
+    plateau's centroid, the first in raster order among equals. A saturated sigmoid gives flat tops of
+    1.0 over an object, and the first pixel of such a top would sit on its edge, not in its middle."""
+    roots, counts = np.unique(lab, return_counts=True)
+    reps = list(idx[np.isin(lab, roots[counts == 1])])
+    rows, cols = np.divmod(idx, width)
+    for root in roots[counts > 1]:
+        members = lab == root
+        r, c = rows[members], cols[members]
+        d2 = (r - r.mean()) ** 2 + (c - c.mean()) ** 2
+        reps.append(idx[members][np.argmin(d2)])  # argmin: the first (raster order) among equal distances
+    return np.sort(np.asarray(reps, dtype=np.intp))
+
+
+def dense_peaks(
+    quality: npt.ArrayLike,
+    nms_radius: int = DENSE_NMS_RADIUS,
+    min_quality: float = DENSE_MIN_QUALITY,
+    limit: int | None = None,
+) -> npt.NDArray[np.intp]:
+    """Peaks of a quality map ``(H, W)``: ``(K, 2)`` ``[row, col]``, best first, at most ``limit``.
+
+    A peak is a pixel equal to the maximum of its ``(2r+1) x (2r+1)`` neighbourhood and at
+    least ``min_quality``; a plateau (8-connected equal values) is one peak when every pixel of
+    it is such a maximum, and none otherwise. Then greedy non-maximum
+    suppression: a peak within ``r`` pixels (centre distance) of a better one is dropped.
+    Equal qualities rank in raster order, so the result is deterministic. Non-finite
+    quality is never a peak and suppresses nothing.
+    """
+    q = np.array(quality, dtype=np.float64)  # a copy: the caller's map stays as it was
+    if q.ndim != 2:
+        raise ValueError(f"quality map must have shape (H, W), got {q.shape}")
+    if nms_radius < 0:
+        raise ValueError(f"nms_radius must be >= 0, got {nms_radius}")
+    valid = np.isfinite(q)
+    q[~valid] = -np.inf
+    r = int(nms_radius)
+    padded = np.pad(q, r, constant_values=-np.inf)
+    local_max = np.lib.stride_tricks.sliding_window_view(padded, (2 * r + 1, 2 * r + 1)).max(axis=(-2, -1))
+    is_max = valid & (q >= local_max)
+    cand = is_max & (q >= min_quality)
+    if not cand.any():
+        return np.zeros((0, 2), dtype=np.intp)
+    labels = _plateau_labels(q, valid)
+    # A plateau is a peak only as a whole: one with any pixel that sees a higher value (a shoulder, or
+    # the flat background around a peak) is none, however far from that value its other pixels lie.
+    cand &= ~np.isin(labels, labels[valid & ~is_max])
+    if not cand.any():
+        return np.zeros((0, 2), dtype=np.intp)
+    idx = np.flatnonzero(cand)
+    idx = _representatives(idx, labels.reshape(-1)[idx], q.shape[1])
+    order = idx[np.argsort(-q.reshape(-1)[idx], kind="stable")]  # stable over raster order: ties by raster
+    rows, cols = np.divmod(order, q.shape[1])
+    kept: list[int] = []
+    for k in range(len(order)):
+        if limit is not None and len(kept) >= limit:
+            break
+        if kept:
+            d2 = (rows[kept] - rows[k]) ** 2 + (cols[kept] - cols[k]) ** 2
+            if (d2 <= r * r).any():
+                continue
+        kept.append(k)
+    return np.stack([rows[kept], cols[kept]], axis=-1)
+
+
+def decode_dense(
+    maps: npt.ArrayLike,
+    input_size: int,
+    top_k: int | None = None,
+    *,
+    nms_radius: int = DENSE_NMS_RADIUS,
+    min_quality: float = DENSE_MIN_QUALITY,
+) -> tuple[FloatArray, FloatArray]:
+    """One sample's dense maps ``(5, M, M)`` -> ``(params (K, 5), scores (K,))`` in input pixels, best first.
+
+    ``K`` may be 0 (nothing reaches ``min_quality``): arrays of shape ``(0, 5)`` and ``(0,)``.
+    Peaks whose geometry is not finite are dropped (they could not be drawn or sent as JSON).
+    """
+    g = np.asarray(maps, dtype=np.float64)
+    if g.ndim != 3 or g.shape[0] != DENSE_MAPS or g.shape[1] != g.shape[2] or g.shape[1] == 0:
+        raise ValueError(
+            f"dense head output must have shape (5, M, M) "
+            f"(quality, cos 2t, sin 2t, width, height on a square map), got {g.shape}"
+        )
+    quality = np.where(np.isfinite(g[1:]).all(axis=0), g[0], np.nan)
+    peaks = dense_peaks(quality, nms_radius, min_quality, None if top_k is None else max(0, top_k))
+    rows, cols = peaks[:, 0], peaks[:, 1]
+    stride = input_size / g.shape[2]
+    v = g[:, rows, cols]
+    params = np.stack(
+        [
+            (cols + 0.5) * stride - 0.5,
+            (rows + 0.5) * stride - 0.5,
+            decode_angle(v[2], v[1]),
+            np.maximum(v[4], 0.0) * input_size,
+            np.maximum(v[3], 0.0) * input_size,
+        ],
+        axis=-1,
+    ).reshape(-1, 5)
+    return params, v[0].copy()
 
 
 def decode_categories(

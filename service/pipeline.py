@@ -149,7 +149,9 @@ def rank(
     crop ``box`` was taken from, scores ``(K,)`` highest first; categories
     ``[(label, probability)]`` highest first (empty when the model has none).
     """
-    net_params, scores = decode_grasps(card.head, outputs["grasp"], card.spec().input_size, top_k)
+    net_params, scores = decode_grasps(
+        card.head, outputs["grasp"], card.spec().input_size, top_k, **card.decode_options()
+    )
     cats = decode_categories(outputs["class_logits"], card.categories) if "class_logits" in outputs else []
     return box.to_image(net_params), scores, cats
 

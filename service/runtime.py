@@ -4,7 +4,7 @@
 ``(N, C, S, S)`` float32 (see :func:`service.preprocess.preprocess`) and returns
 the head outputs keyed by role, not by ONNX name:
 
-* ``"grasp"``: ``(N, 6)`` (``direct``) or ``(N, 7, S, S)`` (``multigrasp``);
+* ``"grasp"``: ``(N, 6)`` (``direct``), ``(N, 7, S, S)`` (``multigrasp``) or ``(N, 5, M, M)`` (``dense``);
 * ``"class_logits"``: ``(N, C)``, only when the card lists categories.
 
 Input/output names, head, grid, categories and preprocessing all come from the
@@ -108,7 +108,10 @@ class OnnxRuntime:
             for role, arr in out.items():
                 if arr.shape[:1] != (2,):
                     raise ValueError(f"output {role!r} has shape {arr.shape} for a batch of 2")
-            decode_grasps(self.card.head, out["grasp"][0], s.input_size, 1)
+            grasp = out["grasp"]
+            if self.card.head == "dense" and self.card.grid and grasp.shape[2:] != (self.card.grid, self.card.grid):
+                raise ValueError(f"dense maps are {grasp.shape[2:]} but the card's grid says {self.card.grid}")
+            decode_grasps(self.card.head, grasp[0], s.input_size, 1, **self.card.decode_options())
             if "class_logits" in out:
                 decode_categories(out["class_logits"][0], self.card.categories)
         except ValueError as exc:

@@ -2,12 +2,17 @@
 
 * :func:`make_model` ``head="multigrasp"``: input ``(N, 3, 224, 224)`` -> a
   stride-32 convolution -> ``grasp`` ``(N, 7, 7, 7)``; ``head="direct"``:
-  global mean -> Gemm -> Sigmoid -> ``grasp`` ``(N, 6)``. With ``labels``, also
+  global mean -> Gemm -> Sigmoid -> ``grasp`` ``(N, 6)``; ``head="dense"``: a
+  stride-4 convolution -> ``grasp`` ``(N, 5, 56, 56)`` with a Sigmoid on the
+  quality channel only (``dense_side`` other sides, ``dense_square=False`` a
+  ``(56, 28)`` map that the runtime must refuse). With ``labels``, also
   ``class_logits`` ``(N, C)`` (global mean -> Gemm). The ONNX names are
   deliberately not the card's defaults, so the runtime must read them from the
   card. Batch axis dynamic.
 * ``width > 0`` inserts a stack of 3x3 stride-2 convolutions of that width in
-  front of the head: a model of realistic cost for benchmarks.
+  front of the head: a model of realistic cost for benchmarks (not with ``dense``).
+* ``depth`` is the card's ``depth`` (``"required"`` or ``"optional"``); ``dense``
+  its ``dense`` entry (decoding options).
 * Plain fakes over the runtime's interface (``card``, ``spec``, ``predict``):
   :class:`GatedRuntime` holds every batch until released and records batch
   sizes; :class:`FailingRuntime` raises for batches that hold a chosen input.
@@ -17,18 +22,20 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from service.card import ModelCard, OnnxInfo, save_card
+from service.card import DenseDecoding, ModelCard, OnnxInfo, save_card
 from service.preprocess import PreprocessSpec
 from service.runtime import Outputs, Runtime
 
 LABELS = ["container", "tool", "food box"]
 INPUT, GRASP, CLASS = "rgbd_in", "grasp_map", "category_logits"
+DENSE_SIDE = 56  # dense maps at 1/4 of the 224 input, as the project's dense head
 
 
 def _init(name: str, arr: npt.ArrayLike) -> onnx.TensorProto:
@@ -42,8 +49,13 @@ def make_model(
     name: str = "tiny",
     width: int = 0,
     seed: int = 0,
+    depth: Literal["required", "optional"] = "required",
+    dense: dict[str, Any] | None = None,
+    dense_square: bool = True,
 ) -> Path:
     """Write ``directory/<name>.onnx`` and its card ``<name>.json``; returns the ``.onnx`` path."""
+    if head == "dense" and width:
+        raise ValueError("the dense tiny model has no feature stack (its maps are at stride 4)")
     rng = np.random.default_rng(seed)
     spec = PreprocessSpec()
     c, s, grid = spec.channels, spec.input_size, 7
@@ -70,6 +82,26 @@ def make_model(
         inits += [_init("wg", w), _init("bg", b)]
         nodes.append(helper.make_node("Conv", [feat, "wg", "bg"], [GRASP], strides=[k, k]))
         outputs.append(helper.make_tensor_value_info(GRASP, TensorProto.FLOAT, ["N", 7, grid, grid]))
+    elif head == "dense":
+        k = spec.input_size // DENSE_SIDE
+        fan_in = feat_c * k * k
+        # quality, cos 2t, sin 2t, w, h: quality varies from pixel to pixel (many peaks), the geometry
+        # around its bias (openings about a sixth of the input, jaws smaller, angles varied).
+        w = (
+            rng.normal(0, 1.0, (5, feat_c, k, k))
+            * (np.array([3.0, 1.0, 1.0, 0.05, 0.05]) / fan_in**0.5)[:, None, None, None]
+        )
+        b = np.array([0.0, 0.3, 0.0, 0.18, 0.1])
+        inits += [_init("wq", w), _init("bq", b), numpy_helper.from_array(np.array([1, 4], np.int64), "split")]
+        kh, kw = (k, k) if dense_square else (k, 2 * k)
+        if not dense_square:
+            inits[-3] = _init("wq", rng.normal(0, 1.0, (5, feat_c, kh, kw)) / fan_in**0.5)
+        nodes.append(helper.make_node("Conv", [feat, "wq", "bq"], ["dmaps"], strides=[kh, kw]))
+        nodes.append(helper.make_node("Split", ["dmaps", "split"], ["dq", "dgeom"], axis=1))
+        nodes.append(helper.make_node("Sigmoid", ["dq"], ["dqs"]))
+        nodes.append(helper.make_node("Concat", ["dqs", "dgeom"], [GRASP], axis=1))
+        side_w = DENSE_SIDE if dense_square else DENSE_SIDE // 2
+        outputs.append(helper.make_tensor_value_info(GRASP, TensorProto.FLOAT, ["N", 5, DENSE_SIDE, side_w]))
     elif head == "direct":
         nodes.append(helper.make_node("ReduceMean", [feat], ["gm"], axes=[2, 3], keepdims=0))
         inits += [_init("wd", rng.normal(0, 0.3, (feat_c, 6))), _init("bd", np.array([0, 0, -1.5, -1.0, 0, 2.0]))]
@@ -102,7 +134,9 @@ def make_model(
         description="test model built by tests/tiny_model.py",
         backbone=f"conv{width}" if width else "none",
         head=head,
-        grid=grid if head == "multigrasp" else None,
+        grid=grid if head == "multigrasp" else DENSE_SIDE if head == "dense" and dense_square else None,
+        depth=depth,
+        dense=DenseDecoding(**dense) if dense is not None else None,
         categories=list(labels or []),
         preprocess=spec.to_dict(),
         onnx=OnnxInfo(file=path.name, input=INPUT, grasp_output=GRASP, class_output=CLASS if labels else None),

@@ -1,0 +1,178 @@
+"""The dense head's decoder on hand-made maps: peaks, suppression, ties, empty and invalid maps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.decode import HEADS, decode_grasps, dense_peaks
+from service.geometry import encode_angle
+
+SIDE, INPUT = 56, 224  # stride 4
+
+
+def maps(theta: float = 0.0, w: float = 0.25, h: float = 0.1, side: int = SIDE) -> np.ndarray:
+    """``(5, side, side)``: zero quality, one angle and size everywhere."""
+    g = np.zeros((5, side, side))
+    sin2, cos2 = encode_angle(theta)
+    g[1], g[2], g[3], g[4] = cos2, sin2, w, h
+    return g
+
+
+def test_dense_is_a_head() -> None:
+    assert "dense" in HEADS
+
+
+def test_one_peak_decodes_to_its_network_pixel_grasp() -> None:
+    g = maps(theta=0.6, w=0.25, h=0.1)
+    g[0, 10, 30] = 0.9
+    g[1:, 10, 30] = [*encode_angle(-1.1)[::-1], 0.3, 0.05]  # cos, sin, w, h of the peak itself
+    params, scores = decode_grasps("dense", g, INPUT)
+    assert params.shape == (1, 5) and scores.shape == (1,)
+    x, y, theta, hh, ww = params[0]
+    # Map pixel (row 10, col 30) at stride 4: centre (30.5 * 4 - 0.5, 10.5 * 4 - 0.5).
+    assert (x, y) == pytest.approx((121.5, 41.5))
+    assert theta == pytest.approx(-1.1)
+    assert ww == pytest.approx(0.3 * INPUT) and hh == pytest.approx(0.05 * INPUT)
+    assert scores[0] == pytest.approx(0.9)
+
+
+def test_angle_channels_are_cos_then_sin() -> None:
+    # cos 2t = 0, sin 2t = 1 is theta = +pi/4; swapping the channels would give 0.
+    g = maps()
+    g[0, 5, 5], g[1, 5, 5], g[2, 5, 5] = 1.0, 0.0, 1.0
+    assert decode_grasps("dense", g, INPUT)[0][0, 2] == pytest.approx(np.pi / 4)
+
+
+def test_negative_sizes_clamp_to_zero_and_any_square_map_uses_its_stride() -> None:
+    g = maps(w=-0.2, h=-0.1, side=7)
+    g[0, 0, 6] = 0.5
+    params, _ = decode_grasps("dense", g, INPUT)
+    stride = INPUT / 7
+    assert params[0, :2] == pytest.approx(((6 + 0.5) * stride - 0.5, 0.5 * stride - 0.5))
+    assert params[0, 3] == 0.0 and params[0, 4] == 0.0
+
+
+def test_two_separated_peaks_rank_by_quality() -> None:
+    g = maps()
+    g[0, 40, 10] = 0.6
+    g[0, 8, 48] = 0.95
+    params, scores = decode_grasps("dense", g, INPUT)
+    assert scores.tolist() == pytest.approx([0.95, 0.6])
+    assert params[:, :2] == pytest.approx(np.array([[48.5 * 4 - 0.5, 8.5 * 4 - 0.5], [10.5 * 4 - 0.5, 40.5 * 4 - 0.5]]))
+    top1, s1 = decode_grasps("dense", g, INPUT, top_k=1)
+    assert top1.shape == (1, 5) and s1.tolist() == pytest.approx([0.95])
+
+
+def test_peaks_closer_than_the_radius_give_one() -> None:
+    g = maps()
+    g[0, 20, 20] = 0.8
+    g[0, 20, 23] = 0.7  # 3 px away: outside a radius-2 window, so a local maximum of its own
+    assert len(decode_grasps("dense", g, INPUT, nms_radius=2)[1]) == 2
+    params, scores = decode_grasps("dense", g, INPUT, nms_radius=3)
+    assert scores.tolist() == pytest.approx([0.8])
+    assert params[0, 0] == pytest.approx(20.5 * 4 - 0.5)
+
+
+def test_equal_peaks_break_ties_in_raster_order() -> None:
+    q = np.zeros((SIDE, SIDE))
+    q[30, 5] = q[10, 40] = q[10, 20] = 0.7
+    assert dense_peaks(q).tolist() == [[10, 20], [10, 40], [30, 5]]
+    # Two equal peaks (not touching) within the radius: the first in raster order stays.
+    q = np.zeros((SIDE, SIDE))
+    q[12, 20] = q[10, 20] = 0.7
+    assert dense_peaks(q, nms_radius=2).tolist() == [[10, 20]]
+    assert dense_peaks(q, nms_radius=1).tolist() == [[10, 20], [12, 20]]
+
+
+def test_a_flat_plateau_gives_one_deterministic_grasp() -> None:
+    g = maps()
+    g[0, 20:25, 30:39] = 1.0  # a saturated sigmoid: one flat top 5 x 9
+    a = decode_grasps("dense", g, INPUT)
+    b = decode_grasps("dense", g.copy(), INPUT)
+    assert len(a[1]) == 1
+    np.testing.assert_array_equal(a[0], b[0])
+    # One grasp, in the plateau's middle (row 22, col 34), not on its edge.
+    assert a[0][0, :2] == pytest.approx((34.5 * 4 - 0.5, 22.5 * 4 - 0.5))
+    # An even-sized plateau has four middle pixels: the first in raster order.
+    q = np.zeros((SIDE, SIDE))
+    q[10:14, 10:14] = 0.5
+    assert dense_peaks(q).tolist() == [[11, 11]]
+
+
+def test_a_constant_map_gives_one_grasp() -> None:
+    g = maps()
+    g[0] = 0.5
+    params, scores = decode_grasps("dense", g, INPUT, top_k=5)
+    assert len(scores) == 1 and scores[0] == 0.5
+
+
+def test_a_shoulder_or_background_plateau_is_no_peak() -> None:
+    q = np.zeros((SIDE, SIDE))
+    q[20, 20] = 0.9
+    q[20, 21:40] = 0.5  # a ridge falling off the peak: its far end is no peak of its own
+    assert dense_peaks(q).tolist() == [[20, 20]]  # nor is the zero background around both
+
+
+def test_a_ring_plateau_counts_once() -> None:
+    # A plateau whose parts are far apart in raster order but connected: one grasp, not one per arm.
+    q = np.zeros((SIDE, SIDE))
+    q[10, 10:40] = q[10:40, 10] = q[10:40, 39] = 0.9  # a U of equal values
+    assert len(dense_peaks(q)) == 1
+
+
+def test_no_peak_above_min_quality_is_empty() -> None:
+    g = maps()
+    g[0] = 0.2
+    g[0, 30, 30] = 0.4
+    params, scores = decode_grasps("dense", g, INPUT, min_quality=0.5)
+    assert params.shape == (0, 5) and scores.shape == (0,)
+    assert len(decode_grasps("dense", g, INPUT, min_quality=0.4)[1]) == 1  # "at or above"
+
+
+def test_nan_never_becomes_a_peak() -> None:
+    g = maps()
+    g[0] = np.nan
+    params, scores = decode_grasps("dense", g, INPUT)
+    assert params.shape == (0, 5) and scores.shape == (0,)
+    g[0, 3, 3] = 0.1  # one finite pixel among NaN: a peak, NaN neighbours do not block it
+    assert decode_grasps("dense", g, INPUT)[1].tolist() == pytest.approx([0.1])
+    g[3, 3, 3] = np.nan  # ... unless its own geometry is not finite
+    assert len(decode_grasps("dense", g, INPUT)[1]) == 0
+
+
+def test_input_is_not_mutated() -> None:
+    g = maps()
+    g[0, 10, 10] = 0.9
+    g[0, 0, 0] = np.nan
+    before = g.copy()
+    decode_grasps("dense", g, INPUT)
+    np.testing.assert_array_equal(g, before)
+    f32 = g.astype(np.float32)
+    f32_before = f32.copy()
+    dense_peaks(f32[0])
+    np.testing.assert_array_equal(f32, f32_before)
+
+
+@pytest.mark.parametrize(
+    "shape", [(5, 56), (4, 56, 56), (6, 56, 56), (5, 56, 28), (5, 0, 0), (1, 5, 56, 56)], ids=str
+)
+def test_wrong_shapes_raise_a_clear_value_error(shape: tuple[int, ...]) -> None:
+    with pytest.raises(ValueError, match=r"dense head output must have shape \(5, M, M\).*got"):
+        decode_grasps("dense", np.zeros(shape), INPUT)
+
+
+def test_negative_radius_is_refused() -> None:
+    with pytest.raises(ValueError, match="nms_radius"):
+        dense_peaks(np.zeros((4, 4)), nms_radius=-1)
+
+
+def test_a_normal_map_always_yields_its_global_maximum() -> None:
+    g = np.random.default_rng(3).random((5, SIDE, SIDE))
+    params, scores = decode_grasps("dense", g, INPUT, top_k=10)
+    assert scores[0] == g[0].max() and len(scores) == 10
+    assert np.all(np.diff(scores) <= 0)
+    # Every kept peak is more than the radius away from every other.
+    rc = (params[:, [1, 0]] + 0.5) / 4 - 0.5
+    d = np.hypot(*(rc[:, None, :] - rc[None, :, :]).transpose(2, 0, 1))
+    assert d[~np.eye(len(rc), dtype=bool)].min() > 2
