@@ -87,11 +87,12 @@ class Frame:
     """One RGB-D frame: ``rgb`` and ``depth`` each as a numpy array, a file path or encoded bytes.
 
     RGB arrays are ``(H, W, 3)`` uint8 in RGB order; depth arrays ``(H, W)``
-    uint16 millimetres or float32 metres (the service's conventions).
+    uint16 millimetres or float32 metres (the service's conventions). ``depth=None``
+    sends RGB alone, which a model whose card says ``"depth": "optional"`` accepts.
     """
 
     rgb: ImageLike
-    depth: ImageLike
+    depth: ImageLike | None
     sequence: int | None = None
     frame_id: str | None = None
     _cache: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
@@ -111,6 +112,8 @@ class Frame:
         return out
 
     def depth_bytes(self) -> bytes:
+        if self.depth is None:
+            raise ValueError("this frame has no depth")
         if "depth_bytes" not in self._cache:
             if isinstance(self.depth, bytes):
                 self._cache["depth_bytes"] = self.depth
@@ -141,6 +144,8 @@ class Frame:
 
     def depth_array(self) -> npt.NDArray[Any]:
         """``(H, W)`` uint16 (mm) or float32 (m) depth pixels."""
+        if self.depth is None:
+            raise ValueError("this frame has no depth")
         if "depth_array" not in self._cache:
             if isinstance(self.depth, np.ndarray):
                 arr = self.depth
@@ -158,21 +163,22 @@ class Frame:
         return out
 
     def multipart_files(self, rgb_format: str = "png") -> dict[str, tuple[str, bytes, str]]:
-        """``files=`` for an httpx multipart request: ``rgb`` and ``depth`` parts with names and types."""
+        """``files=`` for an httpx multipart request: ``rgb`` and ``depth`` parts with names and types
+        (no ``depth`` part for a frame without depth)."""
         rgb = self.rgb_bytes(rgb_format)
-        depth = self.depth_bytes()
-        rt, dt = sniff_content_type(rgb), sniff_content_type(depth)
-        return {
-            "rgb": ("rgb" + _EXT.get(rt, ".bin"), rgb, rt),
-            "depth": ("depth" + _EXT.get(dt, ".bin"), depth, dt),
-        }
+        rt = sniff_content_type(rgb)
+        files = {"rgb": ("rgb" + _EXT.get(rt, ".bin"), rgb, rt)}
+        if self.depth is not None:
+            depth = self.depth_bytes()
+            dt = sniff_content_type(depth)
+            files["depth"] = ("depth" + _EXT.get(dt, ".bin"), depth, dt)
+        return files
 
 
 def as_frame(rgb: ImageLike | Frame, depth: ImageLike | None = None) -> Frame:
+    """A :class:`Frame` as it is, or one made of ``rgb`` and ``depth`` (``None``: RGB alone)."""
     if isinstance(rgb, Frame):
         return rgb
-    if depth is None:
-        raise TypeError("depth is required unless a Frame is given")
     return Frame(rgb, depth)
 
 

@@ -30,7 +30,7 @@ SCHEMES = ("http://", "https://", "grpc://")
 DEFAULT_TIMEOUT_S = 5.0
 T = TypeVar("T")
 
-FrameLike = Frame | tuple[ImageLike, ImageLike]
+FrameLike = Frame | tuple[ImageLike, ImageLike | None]
 
 
 def _scheme(target: str) -> str:
@@ -108,7 +108,11 @@ class GraspClient:
         frame_id: str | None = None,
         timeout_s: float | None = None,
     ) -> Detection:
-        """Ranked grasps for one RGB-D image (arrays, file paths, bytes, or a :class:`Frame`)."""
+        """Ranked grasps for one RGB-D image (arrays, file paths, bytes, or a :class:`Frame`).
+
+        ``depth=None`` sends RGB alone (for a model whose card says ``"depth": "optional"``; the
+        result's ``depth_used`` is then false).
+        """
         frame = as_frame(rgb, depth)
         opts = _options(top_k, depth_scale, camera, frame_id)
         t = self.timeout_s if timeout_s is None else timeout_s

@@ -71,10 +71,13 @@ def build_request(
     """A ``DetectRequest`` for one frame (the load test builds these once per payload)."""
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
+    has_depth = frame.depth is not None
     if encoding == "raw":
-        rgb, depth = raw_image(frame.rgb_array()), raw_image(frame.depth_array())
+        rgb = raw_image(frame.rgb_array())
+        depth = raw_image(frame.depth_array()) if has_depth else None
     else:
-        rgb, depth = pb.Image(encoded=frame.rgb_bytes(rgb_format)), pb.Image(encoded=frame.depth_bytes())
+        rgb = pb.Image(encoded=frame.rgb_bytes(rgb_format))
+        depth = pb.Image(encoded=frame.depth_bytes()) if has_depth else None
     req = pb.DetectRequest(rgb=rgb, depth=depth, top_k=opts.top_k, sequence=sequence, freshest_only=freshest_only)
     if opts.depth_scale is not None:
         req.depth_scale = opts.depth_scale
@@ -114,6 +117,7 @@ def to_detection(resp: pb.DetectResponse, frame_id: str | None = None) -> Detect
         timing_ms=dict(resp.timing_ms),
         frame_id=frame_id,
         sequence=resp.sequence,
+        depth_used=resp.depth_used,
     )
 
 

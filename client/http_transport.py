@@ -50,11 +50,10 @@ def build_request(
         raise ValueError(f"body must be one of {', '.join(BODIES)}, got {body!r}")
     frame_id = opts.frame_id if opts.frame_id is not None else frame.frame_id
     if body == "json":
-        doc: dict[str, Any] = {
-            "rgb": base64.b64encode(frame.rgb_bytes(rgb_format)).decode("ascii"),
-            "depth": base64.b64encode(frame.depth_bytes()).decode("ascii"),
-            "top_k": opts.top_k,
-        }
+        doc: dict[str, Any] = {"rgb": base64.b64encode(frame.rgb_bytes(rgb_format)).decode("ascii")}
+        if frame.depth is not None:
+            doc["depth"] = base64.b64encode(frame.depth_bytes()).decode("ascii")
+        doc["top_k"] = opts.top_k
         if opts.depth_scale is not None:
             doc["depth_scale"] = opts.depth_scale
         if opts.camera is not None:

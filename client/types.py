@@ -82,6 +82,8 @@ class Detection:
     timing_ms: dict[str, float]
     frame_id: str | None = None
     sequence: int | None = None
+    #: false when the frame was sent without depth (the server ran a depth-optional model on RGB alone)
+    depth_used: bool = True
 
     @property
     def best(self) -> Grasp | None:
@@ -100,6 +102,7 @@ class Detection:
             timing_ms={str(k): float(v) for k, v in (body.get("timing_ms") or {}).items()},
             frame_id=body.get("frame_id"),
             sequence=sequence if sequence is not None else body.get("sequence"),
+            depth_used=bool(body.get("depth_used", True)),
         )
 
 

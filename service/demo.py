@@ -4,9 +4,10 @@ Installed on the HTTP app by :func:`install_demo` (one call in
 :func:`service.http_app.create_app`):
 
 * ``GET /``: a static page (``service/static/index.html``, plain HTML/CSS/JS,
-  no build step, nothing from a CDN) that sends an RGB-D pair to
-  ``POST /v1/grasp`` and draws the returned grasps on a canvas from their
-  corners, with a live panel fed by ``GET /demo/stats``;
+  no build step, nothing from a CDN) that sends an RGB-D pair (or RGB alone,
+  when the model's card says ``"depth": "optional"``) to ``POST /v1/grasp``
+  and draws the returned grasps on a canvas from their corners, with a live
+  panel fed by ``GET /demo/stats``;
 * ``POST /v1/grasp/render``: the request of ``POST /v1/grasp`` (same parsing,
   same pipeline), answered with a PNG of the sent RGB image with the grasps
   drawn by :func:`service.draw.draw_grasps`; its size is the input's;
@@ -294,6 +295,7 @@ def demo_router(detector: Detector, settings: Settings) -> APIRouter:
             "The same request as `POST /v1/grasp` (multipart or JSON, same options); the answer is the sent RGB "
             "image, same size, with the grasps drawn: the top one thick with a centre dot, the others fainter. "
             "Opening edges (p0-p1, p2-p3) red, plate edges (p1-p2, p3-p0) cyan. Headers: `X-Grasp-Count`, "
+            "`X-Depth-Used` (`false` when no depth was sent to a depth-optional model), "
             "`Server-Timing` (the stages of `timing_ms`)."
         ),
         response_class=Response,
@@ -303,8 +305,8 @@ def demo_router(detector: Detector, settings: Settings) -> APIRouter:
                 "required": True,
                 "description": "as for POST /v1/grasp",
                 "content": {
-                    "multipart/form-data": {"schema": {"type": "object", "required": ["rgb", "depth"]}},
-                    "application/json": {"schema": {"type": "object", "required": ["rgb", "depth"]}},
+                    "multipart/form-data": {"schema": {"type": "object", "required": ["rgb"]}},
+                    "application/json": {"schema": {"type": "object", "required": ["rgb"]}},
                 },
             }
         },
@@ -318,12 +320,18 @@ def demo_router(detector: Detector, settings: Settings) -> APIRouter:
         )
         decode_ms = (time.perf_counter() - t0) * 1000.0
         # Decoded once here (the drawing needs the pixels); the detector takes the arrays as they are.
-        det = await detector.detect(rgb, depth, dataclasses.replace(opts, depth_scale=None), deadline)
+        # No depth sent stays None, so that the detector applies the card's depth rule as for /v1/grasp.
+        sent_depth = None if depth_bytes is None else depth
+        det = await detector.detect(rgb, sent_depth, dataclasses.replace(opts, depth_scale=None), deadline)
         body = await run_in_threadpool(render_png, rgb, det)
         timing = dict(det.timing_ms)
         timing["decode"] = round(timing.get("decode", 0.0) + decode_ms, 3)
         timing["total"] = round(timing.get("total", 0.0) + decode_ms, 3)
-        headers = {"X-Grasp-Count": str(len(det.scores)), "Server-Timing": _server_timing(timing)}
+        headers = {
+            "X-Grasp-Count": str(len(det.scores)),
+            "X-Depth-Used": "true" if det.depth_used else "false",
+            "Server-Timing": _server_timing(timing),
+        }
         return Response(body, media_type="image/png", headers=headers)
 
     @router.get("/demo/stats", summary="Live stats for the demo page: rates over the last `window` seconds")

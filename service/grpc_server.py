@@ -100,6 +100,7 @@ def detection_to_proto(
         timing_ms=det.timing_ms,
         sequence=sequence,
         skipped_frames=skipped,
+        depth_used=det.depth_used,
     )
 
 
@@ -140,7 +141,9 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
     ) -> pb.DetectResponse:
         s = self.settings
         rgb = image_from_proto(req.rgb, "rgb", s.max_image_pixels)
-        depth = image_from_proto(req.depth, "depth", s.max_image_pixels)
+        # Unset, or set with no data: no depth sent (the pipeline checks the model's card allows that).
+        sent = req.HasField("depth") and req.depth.WhichOneof("data") is not None
+        depth = image_from_proto(req.depth, "depth", s.max_image_pixels) if sent else None
         opts = options_from_proto(req, s.default_top_k)
         det = await self.detector.detect(rgb, depth, opts, self.detector.deadline(context.time_remaining()))
         card = det.model or self.detector.card

@@ -52,7 +52,12 @@ class GraspRequestJSON(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     rgb: str = Field(description="base64 PNG/JPEG, 8-bit RGB")
-    depth: str = Field(description="base64 16-bit PNG (mm), float32 TIFF (m) or .npy")
+    depth: str | None = Field(
+        default=None,
+        description="base64 16-bit PNG (mm), float32 TIFF (m) or .npy. May be left out when the model's card "
+        'says "depth": "optional" (GET /v1/models): the model then runs on an empty depth channel, the answer '
+        'has "depth_used": false and every pose is null; with a "required" model, leaving it out is a 422',
+    )
     top_k: int = Field(default=5, description="how many grasps to return")
     depth_scale: float | None = Field(default=None, gt=0, description="metres per stored depth unit")
     camera: CameraModel | None = Field(default=None, description="pinhole intrinsics; adds each grasp's 3-D pose")
@@ -94,6 +99,7 @@ class GraspResponse(BaseModel):
     grasps: list[GraspOut]
     categories: list[CategoryOut]
     timing_ms: dict[str, float]
+    depth_used: bool = Field(description="true when the request sent depth; false when the model ran without it")
 
 
 class ErrorDetail(BaseModel):
@@ -206,7 +212,7 @@ def _validation_message(exc: ValidationError | RequestValidationError) -> str:
     return "; ".join(parts)
 
 
-async def _parse_json(request: Request) -> tuple[bytes, bytes, Options]:
+async def _parse_json(request: Request) -> tuple[bytes, bytes | None, Options]:
     body = await request.body()
     try:
         req = GraspRequestJSON.model_validate_json(body)
@@ -216,7 +222,7 @@ async def _parse_json(request: Request) -> tuple[bytes, bytes, Options]:
         raise BadInput(_validation_message(exc)) from None
     cam = Camera(**req.camera.model_dump()) if req.camera else None
     opts = Options(top_k=req.top_k, depth_scale=req.depth_scale, camera=cam, frame_id=req.frame_id)
-    return _b64(req.rgb, "rgb"), _b64(req.depth, "depth"), opts
+    return _b64(req.rgb, "rgb"), None if req.depth is None else _b64(req.depth, "depth"), opts
 
 
 def form_number(value: Any, name: str, kind: type) -> Any:
@@ -228,7 +234,7 @@ def form_number(value: Any, name: str, kind: type) -> Any:
         raise BadInput(f"{name} must be a {kind.__name__}, got {value[:40]!r}") from None
 
 
-async def _parse_form(request: Request) -> tuple[bytes, bytes, Options]:
+async def _parse_form(request: Request) -> tuple[bytes, bytes | None, Options]:
     form = await request.form(max_files=2, max_fields=len(FORM_FIELDS), max_part_size=64 * 1024)
     try:
         unknown = set(form.keys()) - FORM_FIELDS
@@ -240,6 +246,8 @@ async def _parse_form(request: Request) -> tuple[bytes, bytes, Options]:
         for name in ("rgb", "depth"):
             f = form.get(name)
             if f is None:
+                if name == "depth":  # whether the model may go without is the pipeline's call (its card)
+                    continue
                 raise BadInput(f"{name}: missing file")
             if not isinstance(f, UploadFile):
                 raise BadInput(f"{name} must be sent as a file part (with a filename)")
@@ -261,13 +269,16 @@ async def _parse_form(request: Request) -> tuple[bytes, bytes, Options]:
         frame_id = form.get("frame_id", "")
         if not isinstance(frame_id, str) or len(frame_id) > 256:
             raise BadInput("frame_id must be a string of at most 256 characters")
-        return files["rgb"], files["depth"], Options(top_k, depth_scale, cam, frame_id)
+        return files["rgb"], files.get("depth"), Options(top_k, depth_scale, cam, frame_id)
     finally:
         await form.close()
 
 
-async def parse_grasp_request(request: Request) -> tuple[bytes, bytes, Options]:
-    """The body of ``POST /v1/grasp`` (and of every endpoint that takes the same request): multipart or JSON."""
+async def parse_grasp_request(request: Request) -> tuple[bytes, bytes | None, Options]:
+    """The body of ``POST /v1/grasp`` (and of every endpoint that takes the same request): multipart or JSON.
+
+    Depth is ``None`` where the request left it out.
+    """
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype == "multipart/form-data":
         return await _parse_form(request)
@@ -330,10 +341,15 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
     json_defs = json_schema.pop("$defs", {})
     form_schema = {
         "type": "object",
-        "required": ["rgb", "depth"],
+        "required": ["rgb"],
         "properties": {
             "rgb": {"type": "string", "format": "binary", "description": "PNG/JPEG, 8-bit RGB"},
-            "depth": {"type": "string", "format": "binary", "description": "16-bit PNG (mm), float32 TIFF (m), .npy"},
+            "depth": {
+                "type": "string",
+                "format": "binary",
+                "description": "16-bit PNG (mm), float32 TIFF (m), .npy. May be left out when the model's card says "
+                '"depth": "optional" (then "depth_used" is false and poses are null); else a 422',
+            },
             "top_k": {"type": "integer", "default": 5},
             "depth_scale": {"type": "number"},
             "camera": {"type": "string", "description": 'JSON {"fx", "fy", "cx", "cy"}'},
@@ -343,7 +359,7 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
 
     @app.post(
         "/v1/grasp",
-        summary="Detect grasps in one RGB-D image",
+        summary="Detect grasps in one RGB-D image (RGB alone for a depth-optional model)",
         response_model=GraspResponse,
         responses={c: {"model": ErrorBody} for c in (400, 413, 415, 422, 503, 504)},
         openapi_extra={

@@ -4,7 +4,8 @@
 
 Pure steps (no event loop, no server):
 
-* :func:`decode_images` bytes or raw arrays -> ``(H, W, 3)`` uint8 RGB and ``(H, W)`` float32 metres;
+* :func:`decode_images` bytes or raw arrays -> ``(H, W, 3)`` uint8 RGB and ``(H, W)`` float32 metres
+  (all zero, the empty depth channel, where no depth was sent: :func:`check_depth_sent` says when that is allowed);
 * :func:`prepare` -> network input ``(C, S, S)`` float32 and the :class:`CropBox`;
 * :func:`rank` one sample's outputs -> grasps ``(K, 5)`` ``[x, y, theta, h, w]`` in image pixels,
   scores ``(K,)`` highest first, and ``[(label, probability)]``;
@@ -101,6 +102,8 @@ class Detection:
     categories: list[tuple[str, float]]
     poses: list[Pose | None] | None
     timing_ms: dict[str, float] = field(default_factory=dict)
+    #: false when the request sent no depth (a depth-optional model ran on an empty depth channel)
+    depth_used: bool = True
     #: the card of the model that answered (after a reload it may differ from the detector's current one)
     model: ModelCard | None = None
 
@@ -112,12 +115,27 @@ class Detection:
 # --------------------------------------------------------------------------- pure steps
 
 
+def check_depth_sent(card: ModelCard, depth_sent: bool) -> None:
+    """Raise :class:`BadInput` when no depth was sent to a model whose card says it requires depth."""
+    if not depth_sent and card.depth != "optional":
+        raise BadInput(
+            f'depth: missing; model {card.name} {card.version} requires depth (its card says "depth": '
+            f'"{card.depth}"); send a depth image, or serve a model whose card says "depth": "optional"'
+        )
+
+
 def decode_images(
-    rgb: ImageIn, depth: ImageIn, depth_scale: float | None = None, max_pixels: int = 4096 * 4096
+    rgb: ImageIn, depth: ImageIn | None, depth_scale: float | None = None, max_pixels: int = 4096 * 4096
 ) -> tuple[U8, F32]:
-    """Decode and validate an RGB-D pair. Raises :class:`BadInput` (or :class:`TooLarge`) with a client-safe message."""
+    """Decode and validate an RGB-D pair. Raises :class:`BadInput` (or :class:`TooLarge`) with a client-safe message.
+
+    ``depth=None`` (none sent) gives an all-zero depth of the RGB's size: preprocessing turns it into
+    an empty depth channel. A depth that was sent must hold at least one valid pixel.
+    """
     try:
         rgb_a = decode_rgb(rgb, max_pixels) if isinstance(rgb, bytes) else as_rgb(rgb, max_pixels)
+        if depth is None:
+            return rgb_a, np.zeros(rgb_a.shape[:2], np.float32)
         if isinstance(depth, bytes):
             depth_a = decode_depth(depth, depth_scale, max_pixels)
         else:
@@ -220,6 +238,7 @@ def detection_json(det: Detection, card: ModelCard) -> dict[str, Any]:
         "grasps": grasps,
         "categories": [{"label": label, "score": score} for label, score in det.categories],
         "timing_ms": det.timing_ms,
+        "depth_used": det.depth_used,
     }
 
 
@@ -389,7 +408,7 @@ class Detector:
             raise BadInput(f"top_k must be between 1 and {self.settings.max_top_k}, got {top_k}")
         return top_k
 
-    def _prepare(self, rgb: ImageIn, depth: ImageIn, opts: Options, deadline: float, rt: Runtime) -> _Prepared:
+    def _prepare(self, rgb: ImageIn, depth: ImageIn | None, opts: Options, deadline: float, rt: Runtime) -> _Prepared:
         # Runs on a pool thread.
         if time.monotonic() >= deadline:
             # Waited too long for a decode thread: decoding now would only spend CPU that fresh requests need.
@@ -406,8 +425,12 @@ class Detector:
             prep.result = self.batcher.try_inline(tensor, deadline, rt.predict)
         return prep
 
-    async def detect(self, rgb: ImageIn, depth: ImageIn, opts: Options, deadline: float) -> Detection:
-        """The whole pipeline for one request; raises :class:`service.errors.ServiceError` subclasses."""
+    async def detect(self, rgb: ImageIn, depth: ImageIn | None, opts: Options, deadline: float) -> Detection:
+        """The whole pipeline for one request; raises :class:`service.errors.ServiceError` subclasses.
+
+        ``depth=None``: none was sent; allowed when the model's card says ``"depth": "optional"``
+        (the answer then has ``depth_used`` false and no poses), else :class:`BadInput`.
+        """
         if self._draining:
             raise NotReady("the server is shutting down")
         if not self._ready.is_set():
@@ -420,9 +443,11 @@ class Detector:
         finally:
             self.metrics.inflight.dec()
 
-    async def _detect(self, rgb: ImageIn, depth: ImageIn, opts: Options, deadline: float) -> Detection:
+    async def _detect(self, rgb: ImageIn, depth: ImageIn | None, opts: Options, deadline: float) -> Detection:
         t_start = time.perf_counter()
         rt = self.runtime  # this request's model from start to end, whatever a reload does meanwhile
+        depth_used = depth is not None
+        check_depth_sent(rt.card, depth_used)
         self._upstream += 1
         try:
             prep = await asyncio.get_running_loop().run_in_executor(
@@ -433,7 +458,10 @@ class Detector:
         res = prep.result or await self.batcher.submit(prep.tensor, deadline, rt.predict)
         t_post = time.perf_counter()
         params, scores, cats = rank(res.outputs, prep.box, rt.card, opts.top_k)
-        poses = grasp_poses(params, prep.depth, opts.camera, opts.frame_id) if opts.camera else None
+        poses: list[Pose | None] | None = None
+        if opts.camera is not None:
+            # Without depth there is nothing to back-project: every pose is null, not a guess.
+            poses = grasp_poses(params, prep.depth, opts.camera, opts.frame_id) if depth_used else [None] * len(params)
         t_end = time.perf_counter()
         timing_s = {
             "decode": prep.decode_s,
@@ -445,4 +473,12 @@ class Detector:
         self.metrics.observe_stages(timing_s)
         timing_ms = {k: round(v * 1000.0, 3) for k, v in timing_s.items()}
         timing_ms["total"] = round((t_end - t_start) * 1000.0, 3)
-        return Detection(params=params, scores=scores, categories=cats, poses=poses, timing_ms=timing_ms, model=rt.card)
+        return Detection(
+            params=params,
+            scores=scores,
+            categories=cats,
+            poses=poses,
+            timing_ms=timing_ms,
+            model=rt.card,
+            depth_used=depth_used,
+        )

@@ -53,7 +53,7 @@ def test_runtime_decodes_a_dense_model_with_the_cards_options(tmp_path: Path) ->
     rt = OnnxRuntime(make_model(tmp_path, "dense", dense={"nms_radius": 2, "min_quality": 0.0}))
     out = rt.predict(np.random.default_rng(0).normal(size=(2, 3, 224, 224)).astype(np.float32))
     assert out["grasp"].shape == (2, 5, 56, 56)
-    assert 0.0 <= out["grasp"][:, 0].min() and out["grasp"][:, 0].max() <= 1.0  # the sigmoid is in the graph
+    assert out["grasp"][:, 0].min() >= 0.0 and out["grasp"][:, 0].max() <= 1.0  # the sigmoid is in the graph
     # A stricter card gives fewer grasps from the same model.
     strict = OnnxRuntime(edited(rt.path, dense={"nms_radius": 8, "min_quality": 0.0}))
     box = CropBox(0, 0, 224, 224)

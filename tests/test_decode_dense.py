@@ -103,7 +103,7 @@ def test_a_flat_plateau_gives_one_deterministic_grasp() -> None:
 def test_a_constant_map_gives_one_grasp() -> None:
     g = maps()
     g[0] = 0.5
-    params, scores = decode_grasps("dense", g, INPUT, top_k=5)
+    _, scores = decode_grasps("dense", g, INPUT, top_k=5)
     assert len(scores) == 1 and scores[0] == 0.5
 
 
@@ -154,9 +154,7 @@ def test_input_is_not_mutated() -> None:
     np.testing.assert_array_equal(f32, f32_before)
 
 
-@pytest.mark.parametrize(
-    "shape", [(5, 56), (4, 56, 56), (6, 56, 56), (5, 56, 28), (5, 0, 0), (1, 5, 56, 56)], ids=str
-)
+@pytest.mark.parametrize("shape", [(5, 56), (4, 56, 56), (6, 56, 56), (5, 56, 28), (5, 0, 0), (1, 5, 56, 56)], ids=str)
 def test_wrong_shapes_raise_a_clear_value_error(shape: tuple[int, ...]) -> None:
     with pytest.raises(ValueError, match=r"dense head output must have shape \(5, M, M\).*got"):
         decode_grasps("dense", np.zeros(shape), INPUT)

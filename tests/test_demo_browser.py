@@ -241,3 +241,36 @@ def test_demo_page_end_to_end(
     d.save_screenshot(str(error_shot))
     with capsys.disabled():
         print(f"\n[demo] screenshots: {shot} {depth_shot} {error_shot}")
+
+
+@pytest.fixture(scope="module")
+def optional_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerThread]:
+    model = make_model(tmp_path_factory.mktemp("model"), "dense", LABELS, name="dense-opt", depth="optional")
+    settings = server_settings(max_batch_delay_ms=2)
+    with ServerThread(settings, OnnxRuntime(model, settings)) as srv:
+        yield srv
+
+
+def test_demo_page_sends_rgb_alone_only_where_the_model_allows(
+    browser: Any, server: ServerThread, optional_server: ServerThread, cornell_root: Path
+) -> None:
+    from selenium.webdriver.common.by import By
+
+    d = browser
+    rgb_path = cornell_root / "01" / "pcd0100r.png"
+    # A depth-required model: RGB alone cannot be sent.
+    d.get(server.http_url + "/")
+    wait_for(lambda: d.find_element(By.ID, "depth-need").text == "required by this model", what="the card's depth")
+    d.find_element(By.ID, "rgb-file").send_keys(str(rgb_path))
+    wait_for(lambda: d.find_element(By.ID, "rgb-name").text.startswith("pcd0100r.png"), what="the RGB file")
+    assert d.find_element(By.ID, "run").get_attribute("disabled") is not None
+    assert attr(d, "overlay", "data-state") == "idle"
+    # A depth-optional (dense) model: choosing the RGB image is enough, and the page says depth was not used.
+    d.get(optional_server.http_url + "/")
+    wait_for(lambda: d.find_element(By.ID, "depth-need").text == "optional for this model", what="the card's depth")
+    d.find_element(By.ID, "rgb-file").send_keys(str(rgb_path))
+    wait_for(lambda: attr(d, "overlay", "data-state") == "done", what="the RGB-only result")
+    assert attr(d, "overlay", "data-depth-used") == "false"
+    assert attr(d, "overlay", "data-grasps") == "5"
+    assert "RGB only (no depth sent)" in d.find_element(By.ID, "image-info").text
+    assert "dense" in d.find_element(By.ID, "model").text

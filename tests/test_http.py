@@ -86,7 +86,8 @@ def test_multipart_response_matches_the_in_process_pipeline(client, images, mode
     assert resp.status_code == 200, resp.text
     assert resp.headers["x-request-id"]
     body = resp.json()
-    assert set(body) == {"model", "grasps", "categories", "timing_ms"}
+    assert set(body) == {"model", "grasps", "categories", "timing_ms", "depth_used"}
+    assert body["depth_used"] is True
     assert body["model"] == {"name": "tiny", "version": "0.0.1-test"}
     grasps = body["grasps"]
     assert len(grasps) == 7

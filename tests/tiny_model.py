@@ -4,9 +4,10 @@
   stride-32 convolution -> ``grasp`` ``(N, 7, 7, 7)``; ``head="direct"``:
   global mean -> Gemm -> Sigmoid -> ``grasp`` ``(N, 6)``; ``head="dense"``: a
   stride-4 convolution -> ``grasp`` ``(N, 5, 56, 56)`` with a Sigmoid on the
-  quality channel only (``dense_side`` other sides, ``dense_square=False`` a
-  ``(56, 28)`` map that the runtime must refuse). With ``labels``, also
-  ``class_logits`` ``(N, C)`` (global mean -> Gemm). The ONNX names are
+  quality channel only (``dense_square=False``: a ``(56, 28)`` map that the
+  runtime must refuse; a very negative ``quality_bias``: quality near 0
+  everywhere, so that no peak reaches a card's ``min_quality``). With
+  ``labels``, also ``class_logits`` ``(N, C)`` (global mean -> Gemm). The ONNX names are
   deliberately not the card's defaults, so the runtime must read them from the
   card. Batch axis dynamic.
 * ``width > 0`` inserts a stack of 3x3 stride-2 convolutions of that width in
@@ -52,6 +53,7 @@ def make_model(
     depth: Literal["required", "optional"] = "required",
     dense: dict[str, Any] | None = None,
     dense_square: bool = True,
+    quality_bias: float = 0.0,
 ) -> Path:
     """Write ``directory/<name>.onnx`` and its card ``<name>.json``; returns the ``.onnx`` path."""
     if head == "dense" and width:
@@ -91,7 +93,7 @@ def make_model(
             rng.normal(0, 1.0, (5, feat_c, k, k))
             * (np.array([3.0, 1.0, 1.0, 0.05, 0.05]) / fan_in**0.5)[:, None, None, None]
         )
-        b = np.array([0.0, 0.3, 0.0, 0.18, 0.1])
+        b = np.array([quality_bias, 0.3, 0.0, 0.18, 0.1])
         inits += [_init("wq", w), _init("bq", b), numpy_helper.from_array(np.array([1, 4], np.int64), "split")]
         kh, kw = (k, k) if dense_square else (k, 2 * k)
         if not dense_square:

@@ -1,6 +1,7 @@
 // grasp-detect demo page: plain JS, no build step, nothing from outside this server.
 //
-// Sends the chosen RGB-D pair to POST /v1/grasp, draws the returned grasps on a canvas from their corners
+// Sends the chosen RGB-D pair (or RGB alone, when the model's card says "depth": "optional") to POST /v1/grasp,
+// draws the returned grasps on a canvas from their corners
 // (opening edges p0->p1, p2->p3 and plate edges p1->p2, p3->p0 in the colours of service/draw.py), lists them,
 // and polls GET /demo/stats once a second for the live panel.
 "use strict";
@@ -22,7 +23,11 @@
     hover: -1,
     seq: 0,
     rpsHistory: [],
+    depthOptional: false, // from the model card (GET /v1/models)
   };
+
+  // Enough to send: RGB, plus depth unless the model can do without.
+  const canRun = () => !!(state.rgb && (state.depth || state.depthOptional));
 
   // ------------------------------------------------------------------ inputs
 
@@ -34,7 +39,7 @@
     state[slot] = file;
     $(`${slot}-name`).textContent = file ? `${file.name} (${kb(file.size)})` : "none chosen";
     $(`${slot}-slot`).classList.toggle("filled", !!file);
-    $("run").disabled = !(state.rgb && state.depth);
+    $("run").disabled = !canRun();
   }
 
   // How depth-like a file name is (for a two-file drop): Cornell pcdNNNNd.tiff, Jacquard *_depth.tiff, *.npy.
@@ -60,14 +65,14 @@
       setFile("rgb", rgb);
       setFile("depth", depth);
     }
-    if (state.rgb && state.depth) run();
+    if (canRun()) run();
   }
 
   function setupInputs() {
     for (const slot of ["rgb", "depth"]) {
       $(`${slot}-file`).addEventListener("change", (e) => {
         setFile(slot, e.target.files[0] || null);
-        if (state.rgb && state.depth) run();
+        if (canRun()) run();
       });
       const el = $(`${slot}-slot`);
       el.addEventListener("dragover", (e) => {
@@ -96,7 +101,12 @@
       assignDropped(e.dataTransfer.files, null);
     });
     $("run").addEventListener("click", run);
-    $("top-k").addEventListener("change", () => state.rgb && state.depth && run());
+    $("top-k").addEventListener("change", () => canRun() && run());
+    $("depth-clear").addEventListener("click", () => {
+      $("depth-file").value = "";
+      setFile("depth", null);
+      if (canRun()) run();
+    });
     $("show-rgb").addEventListener("click", () => setView("rgb"));
     $("show-depth").addEventListener("click", () => setView("depth"));
     $("show-all").addEventListener("change", draw);
@@ -201,7 +211,7 @@
   }
 
   async function run() {
-    if (!(state.rgb && state.depth)) return;
+    if (!canRun()) return;
     const seq = ++state.seq;
     const canvas = $("overlay");
     canvas.dataset.state = "loading";
@@ -211,10 +221,10 @@
     const depthScale = $("depth-scale").value.trim();
     const fd = new FormData();
     fd.append("rgb", state.rgb, state.rgb.name || "rgb");
-    fd.append("depth", state.depth, state.depth.name || "depth");
+    if (state.depth) fd.append("depth", state.depth, state.depth.name || "depth");
     fd.append("top_k", $("top-k").value || "5");
     if (depthScale) fd.append("depth_scale", depthScale);
-    const depthPreview = fetchDepthPreview(state.depth, depthScale);
+    const depthPreview = state.depth ? fetchDepthPreview(state.depth, depthScale) : Promise.resolve(null);
     const rgbImage = decodeImage(state.rgb);
     const t0 = performance.now();
     let resp;
@@ -251,7 +261,7 @@
 
   function finish(fn) {
     $("busy").hidden = true;
-    $("run").disabled = !(state.rgb && state.depth);
+    $("run").disabled = !canRun();
     fn();
   }
 
@@ -419,15 +429,22 @@
       drawGrasp(ctx, grasps[state.hover].corners, 3.5 * px);
       label(ctx, grasps[state.hover], state.hover + 1, size * 1.1, true, s);
     }
-    const shown = state.view === "depth" && !state.depthImage ? " (depth preview unavailable: showing RGB)" : "";
+    const noDepth = result.depth_used === false;
+    const shown =
+      state.view === "depth" && !state.depthImage
+        ? noDepth
+          ? " (no depth sent: showing RGB)"
+          : " (depth preview unavailable: showing RGB)"
+        : "";
     $("image-info").textContent =
       `${W} × ${H} px · ${grasps.length} grasp${grasps.length === 1 ? "" : "s"} · ` +
-      `${result.model.name} ${result.model.version}${shown}`;
+      `${noDepth ? "RGB only (no depth sent) · " : ""}${result.model.name} ${result.model.version}${shown}`;
     canvas.dataset.scale = String(s);
     canvas.dataset.width = String(W);
     canvas.dataset.height = String(H);
     canvas.dataset.grasps = String(grasps.length);
     canvas.dataset.view = state.view;
+    canvas.dataset.depthUsed = String(result.depth_used !== false);
     canvas.dataset.state = "done";
   }
 
@@ -491,6 +508,10 @@
     try {
       const card = await (await fetch("/v1/models")).json();
       $("model").textContent = `${card.name} ${card.version}` + (card.head ? ` · ${card.head}` : "");
+      state.depthOptional = card.depth === "optional";
+      $("depth-need").textContent = state.depthOptional ? "optional for this model" : "required by this model";
+      $("depth-slot").classList.toggle("optional", state.depthOptional);
+      $("run").disabled = !canRun();
     } catch (_) {
       /* the header just stays empty */
     }

@@ -134,7 +134,7 @@ class ModelInfo(_message.Message):
     def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ...) -> None: ...
 
 class DetectResponse(_message.Message):
-    __slots__ = ("model", "grasps", "categories", "timing_ms", "sequence", "skipped_frames")
+    __slots__ = ("model", "grasps", "categories", "timing_ms", "sequence", "skipped_frames", "depth_used")
     class TimingMsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -148,10 +148,12 @@ class DetectResponse(_message.Message):
     TIMING_MS_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     SKIPPED_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_USED_FIELD_NUMBER: _ClassVar[int]
     model: ModelInfo
     grasps: _containers.RepeatedCompositeFieldContainer[Grasp]
     categories: _containers.RepeatedCompositeFieldContainer[Category]
     timing_ms: _containers.ScalarMap[str, float]
     sequence: int
     skipped_frames: int
-    def __init__(self, model: _Optional[_Union[ModelInfo, _Mapping]] = ..., grasps: _Optional[_Iterable[_Union[Grasp, _Mapping]]] = ..., categories: _Optional[_Iterable[_Union[Category, _Mapping]]] = ..., timing_ms: _Optional[_Mapping[str, float]] = ..., sequence: _Optional[int] = ..., skipped_frames: _Optional[int] = ...) -> None: ...
+    depth_used: bool
+    def __init__(self, model: _Optional[_Union[ModelInfo, _Mapping]] = ..., grasps: _Optional[_Iterable[_Union[Grasp, _Mapping]]] = ..., categories: _Optional[_Iterable[_Union[Category, _Mapping]]] = ..., timing_ms: _Optional[_Mapping[str, float]] = ..., sequence: _Optional[int] = ..., skipped_frames: _Optional[int] = ..., depth_used: _Optional[bool] = ...) -> None: ...

@@ -51,7 +51,7 @@ class GraspDetectorServicer:
     """Missing associated documentation comment in .proto file."""
 
     def Detect(self, request, context):
-        """One RGB-D image in, ranked grasps out.
+        """One RGB-D image (or RGB alone, for a depth-optional model) in, ranked grasps out.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
