@@ -1,6 +1,8 @@
-"""``grasp-detect RGB DEPTH [--model ...] [--out overlay.png]``: one image through the service's pipeline.
+"""``grasp-detect RGB [DEPTH] [--model ...] [--out overlay.png]``: one image through the service's pipeline.
 
-Prints the ranked grasps (image pixels; ``theta`` in degrees, the closing
+DEPTH may be left out when the model's card says ``"depth": "optional"`` (the
+model then runs on an empty depth channel). Prints the ranked grasps (possibly
+none, for a dense head) (image pixels; ``theta`` in degrees, the closing
 direction against the image x axis, y down) and the category probabilities,
 and draws the grasps on the RGB image with :func:`service.draw.draw_grasps`:
 the best grasp thick, on top and with a centre dot, the others faint.
@@ -21,15 +23,21 @@ from export.eval import resolve_model
 from service.draw import draw_grasps
 from service.errors import ServiceError
 from service.geometry import params_to_corners
-from service.pipeline import decode_images, prepare, rank
+from service.pipeline import check_depth_sent, decode_images, prepare, rank
 from service.runtime import ModelLoadError, OnnxRuntime
 from service.settings import Settings
 
 
 def detect(
-    runtime: OnnxRuntime, rgb_bytes: bytes, depth_bytes: bytes, top_k: int = 5, depth_scale: float | None = None
+    runtime: OnnxRuntime,
+    rgb_bytes: bytes,
+    depth_bytes: bytes | None,
+    top_k: int = 5,
+    depth_scale: float | None = None,
 ) -> dict[str, Any]:
-    """``{"grasps": [{x, y, theta, width, height, score, corners}], "categories": [{label, score}], "rgb": array}``."""
+    """``{"grasps": [{x, y, theta, width, height, score, corners}], "categories": [{label, score}],
+    "depth_used": bool, "rgb": array}``; ``depth_bytes=None`` for RGB alone (a depth-optional model)."""
+    check_depth_sent(runtime.card, depth_bytes is not None)
     rgb, depth = decode_images(rgb_bytes, depth_bytes, depth_scale)
     x, box = prepare(rgb, depth, runtime.card)
     out = runtime.predict(x[None])
@@ -47,7 +55,12 @@ def detect(
         }
         for p, s, c in zip(params, scores, corners, strict=True)
     ]
-    return {"grasps": grasps, "categories": [{"label": lab, "score": p} for lab, p in cats], "rgb": rgb}
+    return {
+        "grasps": grasps,
+        "categories": [{"label": lab, "score": p} for lab, p in cats],
+        "depth_used": depth_bytes is not None,
+        "rgb": rgb,
+    }
 
 
 def overlay(result: dict[str, Any]) -> np.ndarray:
@@ -60,7 +73,13 @@ def overlay(result: dict[str, Any]) -> np.ndarray:
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="grasp-detect", description="Detect grasps in one RGB-D image and draw them.")
     p.add_argument("rgb", help="RGB image (PNG/JPEG, 8-bit)")
-    p.add_argument("depth", help="depth image (16-bit PNG in mm, float32 TIFF in m, or .npy)")
+    p.add_argument(
+        "depth",
+        nargs="?",
+        default=None,
+        help="depth image (16-bit PNG in mm, float32 TIFF in m, or .npy); may be left out when the model's card "
+        'says "depth": "optional"',
+    )
     p.add_argument("--model", default="default", help="MODEL.onnx (card beside it) or 'default' (the bundled model)")
     p.add_argument("--out", help="write the overlay PNG here")
     p.add_argument("--top-k", type=int, default=5, help="grasps to print and draw")
@@ -76,9 +95,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
     try:
         runtime = OnnxRuntime(resolve_model(args.model), Settings(intra_op_threads=args.threads))
-        result = detect(
-            runtime, Path(args.rgb).read_bytes(), Path(args.depth).read_bytes(), args.top_k, args.depth_scale
-        )
+        depth = None if args.depth is None else Path(args.depth).read_bytes()
+        result = detect(runtime, Path(args.rgb).read_bytes(), depth, args.top_k, args.depth_scale)
     except (ModelLoadError, ServiceError, OSError) as exc:
         print(f"grasp-detect: error: {exc}", file=sys.stderr)
         return 1
@@ -86,13 +104,16 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps({k: v for k, v in result.items() if k != "rgb"}, indent=2))
     else:
         card = runtime.card
-        print(f"model {card.name} {card.version} ({card.onnx.precision}); {args.rgb}")
+        without = "" if result["depth_used"] else " (no depth)"
+        print(f"model {card.name} {card.version} ({card.onnx.precision}); {args.rgb}{without}")
         print(f"{'rank':>4} {'score':>6} {'x':>7} {'y':>7} {'theta':>7} {'width':>7} {'height':>7}")
         for i, g in enumerate(result["grasps"], start=1):
             print(
                 f"{i:>4} {g['score']:>6.3f} {g['x']:>7.1f} {g['y']:>7.1f} {np.rad2deg(g['theta']):>6.1f}° "
                 f"{g['width']:>7.1f} {g['height']:>7.1f}"
             )
+        if not result["grasps"]:
+            print("no grasp found")
         if result["categories"]:
             print("categories: " + ", ".join(f"{c['label']} {c['score']:.2f}" for c in result["categories"][:3]))
     if args.out:

@@ -1,4 +1,4 @@
-"""``grasp-eval --model MODEL.onnx|default --data PATH [--json OUT]``: evaluate a model as the service runs it.
+"""``grasp-eval --model MODEL.onnx|default --data PATH [--json OUT] [--no-depth]``: evaluate as the service runs.
 
 Every labelled image under ``PATH`` (Cornell or Jacquard layout, detected by
 :func:`training.data.sources.discover`; ``cornell:PATH`` / ``jacquard:PATH`` name it)
@@ -16,7 +16,12 @@ Metrics (DESIGN.md, "Evaluation"):
   model's labels whose arg-max category is right; ``null`` when there are none
   (Jacquard) or the model has no class head;
 * ``ms_per_image``: mean wall time per image of decode + preprocess +
-  inference + ranking (file reading excluded), batch 1, ``--threads`` onnxruntime threads.
+  inference + ranking (file reading excluded), batch 1, ``--threads`` onnxruntime threads;
+* ``depth_used``: false with ``--no-depth``: every image is sent as RGB alone, as a
+  camera without depth would send it (the model's card must say ``"depth": "optional"``).
+
+An image for which the model gives no grasp at all (a dense head where no peak
+reaches the card's ``min_quality``) counts as a miss.
 """
 
 from __future__ import annotations
@@ -33,8 +38,9 @@ from tqdm import tqdm
 
 from export.images import find_records, read_positives
 from service.card import ModelCard
+from service.errors import BadInput
 from service.geometry import is_correct
-from service.pipeline import decode_images, prepare, rank
+from service.pipeline import check_depth_sent, decode_images, prepare, rank
 from service.runtime import ModelLoadError, OnnxRuntime
 from service.settings import DEFAULT_MODEL, Settings
 from training.data.records import DatasetError, GraspRecord, load_depth
@@ -47,8 +53,10 @@ def resolve_model(model: str | Path | None) -> Path:
     return Path(model)
 
 
-def _inputs(record: GraspRecord) -> tuple[bytes, bytes | np.ndarray]:
+def _inputs(record: GraspRecord, use_depth: bool = True) -> tuple[bytes, bytes | np.ndarray | None]:
     rgb = Path(record.rgb_path).read_bytes()
+    if not use_depth:
+        return rgb, None
     if record.depth_path is not None:
         return rgb, Path(record.depth_path).read_bytes()
     # A point cloud is not something a client sends: turn it into the depth image it would send.
@@ -59,10 +67,15 @@ def _inputs(record: GraspRecord) -> tuple[bytes, bytes | np.ndarray]:
 
 
 def evaluate(
-    runtime: OnnxRuntime, records: list[GraspRecord], progress: bool = True, warmup: int = 2
+    runtime: OnnxRuntime, records: list[GraspRecord], progress: bool = True, warmup: int = 2, use_depth: bool = True
 ) -> dict[str, Any]:
-    """Run every record through the service's pipeline; returns the summary dict (module docstring)."""
+    """Run every record through the service's pipeline; returns the summary dict (module docstring).
+
+    ``use_depth=False`` leaves depth out of every request; raises :class:`service.errors.BadInput`
+    (the service's own refusal) when the model's card requires depth.
+    """
     card: ModelCard = runtime.card
+    check_depth_sent(card, use_depth)
     labelled = [(r, read_positives(r)) for r in records]
     unlabelled = [r.image_id for r, g in labelled if len(g) == 0]
     labelled = [(r, g) for r, g in labelled if len(g) > 0]
@@ -73,20 +86,21 @@ def evaluate(
     times: list[float] = []
     labels = set(card.categories)
     for rec, gt in tqdm(labelled, desc="grasp-eval", unit="img", disable=not progress):
-        rgb_b, depth_b = _inputs(rec)
+        rgb_b, depth_b = _inputs(rec, use_depth)
         t0 = time.perf_counter()
         rgb, depth = decode_images(rgb_b, depth_b)
         x, box = prepare(rgb, depth, card)
         out = runtime.predict(x[None])
         params, scores, cats = rank({k: v[0] for k, v in out.items()}, box, card, top_k=1)
         times.append(time.perf_counter() - t0)
+        found = len(params) > 0  # a dense head may find no peak: a miss
         row: dict[str, Any] = {
             "image": rec.image_id,
             "source": rec.source,
             "object_id": rec.object_id,
-            "correct": is_correct(params[0], gt),
-            "top_grasp": [round(float(v), 3) for v in params[0]],
-            "score": float(scores[0]),
+            "correct": found and is_correct(params[0], gt),
+            "top_grasp": [round(float(v), 3) for v in params[0]] if found else None,
+            "score": float(scores[0]) if found else None,
         }
         if cats and rec.category in labels:
             row["category"] = rec.category
@@ -103,6 +117,8 @@ def evaluate(
         "ms_per_image": float(ms.mean()),
         "ms_per_image_p50": float(np.percentile(ms, 50)),
         "ms_per_image_p90": float(np.percentile(ms, 90)),
+        "depth_used": use_depth,
+        "no_grasp_images": sum(r["top_grasp"] is None for r in per_image),
         "class_images": len(classed),
         "unlabelled_skipped": unlabelled,
         "model": {"name": card.name, "version": card.version, "precision": card.onnx.precision},
@@ -120,6 +136,11 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the summary (and per-image results) to this JSON file")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-depth",
+        action="store_true",
+        help='leave depth out of every image, as a camera without depth would (the card must say "depth": "optional")',
+    )
     return p
 
 
@@ -128,7 +149,10 @@ def main(args: argparse.Namespace) -> int:
     try:
         runtime = OnnxRuntime(path, Settings(intra_op_threads=args.threads))
         records = find_records(args.data)
-        summary = evaluate(runtime, records, progress=not args.no_progress)
+        summary = evaluate(runtime, records, progress=not args.no_progress, use_depth=not args.no_depth)
+    except BadInput as exc:
+        print(f"grasp-eval: error: --no-depth: {exc.message} ({path.with_suffix('.json')})", file=sys.stderr)
+        return 1
     except (ModelLoadError, DatasetError) as exc:
         print(f"grasp-eval: error: {exc}", file=sys.stderr)
         return 1
@@ -138,7 +162,8 @@ def main(args: argparse.Namespace) -> int:
     ca_text = "n/a" if ca is None else f"{ca:.1%} of {summary['class_images']}"
     print(
         f"{summary['model']['name']} {summary['model']['version']} ({summary['model']['precision']}) on {args.data}: "
-        f"{summary['images']} images, grasp accuracy {summary['grasp_accuracy']:.1%}, "
+        f"{summary['images']} images{'' if summary['depth_used'] else ' (no depth)'}, "
+        f"grasp accuracy {summary['grasp_accuracy']:.1%}, "
         f"class accuracy {ca_text}, "
         f"{summary['ms_per_image']:.1f} ms/image"
     )

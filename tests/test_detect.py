@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 
 from export import detect
+from tests.tiny_model import make_model
 
 
-def run_detect(rgb: Path, depth: Path, out: Path, *extra: str) -> int:
-    return detect.main(detect.get_args_parser().parse_args([str(rgb), str(depth), "--out", str(out), *extra]))
+def run_detect(rgb: Path, depth: Path | None, out: Path, *extra: str) -> int:
+    images = [str(rgb)] if depth is None else [str(rgb), str(depth)]
+    return detect.main(detect.get_args_parser().parse_args([*images, "--out", str(out), *extra]))
 
 
 def test_detect_cornell_writes_overlay_of_input_size(
@@ -55,3 +57,42 @@ def test_detect_rejects_mismatched_images(cornell_root: Path, jacquard_root: Pat
     out = tmp_path / "x.png"
     assert run_detect(rgb, depth, out) == 1
     assert not out.exists()
+
+
+def test_detect_rgb_alone_with_a_depth_optional_dense_model(
+    cornell_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    model = make_model(tmp_path, "dense", depth="optional", name="dense")
+    rgb = cornell_root / "01" / "pcd0100r.png"
+    out = tmp_path / "o.png"
+    assert run_detect(rgb, None, out, "--model", str(model), "--json") == 0
+    body = json.loads(capsys.readouterr().out.split("\nwrote ")[0])
+    assert body["depth_used"] is False and len(body["grasps"]) == 5
+    assert all(159 <= g["x"] <= 481 and 79 <= g["y"] <= 401 for g in body["grasps"])  # the centre crop
+    assert cv2.imread(str(out)).shape == (480, 640, 3)
+    assert run_detect(rgb, cornell_root / "01" / "pcd0100d.tiff", out, "--model", str(model), "--json") == 0
+    assert json.loads(capsys.readouterr().out.split("\nwrote ")[0])["depth_used"] is True
+
+
+def test_detect_rgb_alone_with_a_depth_required_model_fails(
+    cornell_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    model = make_model(tmp_path, "multigrasp", name="req")
+    out = tmp_path / "o.png"
+    assert run_detect(cornell_root / "01" / "pcd0100r.png", None, out, "--model", str(model)) == 1
+    assert 'requires depth (its card says "depth": "required")' in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_detect_with_no_grasp_found(cornell_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    model = make_model(
+        tmp_path, "dense", name="empty", depth="optional", quality_bias=-40.0, dense={"min_quality": 0.5}
+    )
+    rgb = cornell_root / "01" / "pcd0100r.png"
+    out = tmp_path / "o.png"
+    assert run_detect(rgb, None, out, "--model", str(model)) == 0
+    assert "no grasp found" in capsys.readouterr().out
+    # Nothing to draw: the overlay is the input image.
+    np.testing.assert_array_equal(cv2.imread(str(out)), cv2.imread(str(rgb)))

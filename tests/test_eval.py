@@ -13,6 +13,7 @@ from export import eval as grasp_eval
 from export.images import read_positives
 from service.geometry import corners_to_params, is_correct
 from service.settings import DEFAULT_MODEL
+from tests.tiny_model import make_model
 from training.data.sources import discover
 
 KEYS = {"images", "grasp_accuracy", "class_accuracy", "ms_per_image"}
@@ -34,9 +35,9 @@ def constant_grasp_accuracy(root: Path) -> float:
     return best
 
 
-def run_eval(data: Path, out: Path, model: str = "default") -> tuple[int, dict]:
+def run_eval(data: Path, out: Path, model: str = "default", *extra: str) -> tuple[int, dict]:
     args = grasp_eval.get_args_parser().parse_args(
-        ["--model", model, "--data", str(data), "--json", str(out), "--no-progress"]
+        ["--model", model, "--data", str(data), "--json", str(out), "--no-progress", *extra]
     )
     rc = grasp_eval.main(args)
     return rc, json.loads(out.read_text()) if out.exists() else {}
@@ -53,6 +54,7 @@ def test_eval_default_model_on_cornell(cornell_root: Path, tmp_path: Path, capsy
     assert set(r) >= KEYS
     assert r["images"] == 68 and len(r["per_image"]) == 68
     assert isinstance(r["images"], int)
+    assert r["depth_used"] is True
     # Far above what a fixed guess scores (0 % on these images): a broken decoder, crop mapping
     # or channel order would not get there.
     baseline = constant_grasp_accuracy(cornell_root)
@@ -78,3 +80,32 @@ def test_eval_reports_a_missing_model(cornell_root: Path, tmp_path: Path, capsys
     rc, r = run_eval(cornell_root, tmp_path / "eval.json", model=str(tmp_path / "nope.onnx"))
     assert rc == 1 and r == {}
     assert "nope.onnx" in capsys.readouterr().err
+
+
+def test_eval_dense_model_with_and_without_depth(cornell_root: Path, tmp_path: Path) -> None:
+    model = make_model(tmp_path, "dense", depth="optional", name="dense")
+    rc, with_depth = run_eval(cornell_root, tmp_path / "d.json", str(model))
+    assert rc == 0 and set(with_depth) >= KEYS and with_depth["depth_used"] is True
+    rc, without = run_eval(cornell_root, tmp_path / "nd.json", str(model), "--no-depth")
+    assert rc == 0 and set(without) >= KEYS
+    assert without["depth_used"] is False and without["images"] == 68
+    # The depth channel was left empty: the grasps differ from the run with depth.
+    assert [p["top_grasp"] for p in without["per_image"]] != [p["top_grasp"] for p in with_depth["per_image"]]
+
+
+def test_eval_no_depth_needs_a_depth_optional_card(
+    cornell_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    model = make_model(tmp_path, "multigrasp", name="req")
+    rc, r = run_eval(cornell_root, tmp_path / "x.json", str(model), "--no-depth")
+    assert rc == 1 and r == {}
+    err = capsys.readouterr().err
+    assert "--no-depth" in err and 'requires depth (its card says "depth": "required")' in err and "req.json" in err
+
+
+def test_eval_counts_an_image_without_any_grasp_as_a_miss(cornell_root: Path, tmp_path: Path) -> None:
+    model = make_model(tmp_path, "dense", name="empty", quality_bias=-40.0, dense={"min_quality": 0.5})
+    rc, r = run_eval(cornell_root, tmp_path / "e.json", str(model))
+    assert rc == 0 and r["images"] == 68
+    assert r["grasp_accuracy"] == 0.0 and r["no_grasp_images"] == 68
+    assert all(p["top_grasp"] is None and p["score"] is None and not p["correct"] for p in r["per_image"])
