@@ -43,6 +43,7 @@ if str(REPO) not in sys.path:  # run as a script: python bench/soak.py
 from client.loadtest import LoadConfig, run_load  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
+from service.livestats import buckets_from_metrics_text, quantile_bucket  # noqa: E402
 from tests.launcher import ServeProcess  # noqa: E402
 
 
@@ -89,22 +90,10 @@ async def latency_probe(target: str, duration_s: float = 2.0) -> dict[str, Any]:
 
 def server_quantile(http: str, q: float, methods: tuple[str, ...] = ("POST /v1/grasp",), ok: str = "200") -> float:
     """Upper bucket bound (seconds) of the ``q`` quantile of the server's own request-duration histogram
-    (from the first byte seen to the last byte sent), for answers with status ``ok``."""
-    from prometheus_client.parser import text_string_to_metric_families
-
-    text = httpx.get(http + "/metrics", timeout=10).text
-    buckets: dict[float, float] = {}
-    for fam in text_string_to_metric_families(text):
-        if fam.name != "grasp_request_duration_seconds":
-            continue
-        for smp in fam.samples:
-            if smp.name.endswith("_bucket") and smp.labels["method"] in methods and smp.labels["status"] == ok:
-                le = float(smp.labels["le"])
-                buckets[le] = buckets.get(le, 0.0) + smp.value
-    if not buckets or buckets[float("inf")] == 0:
-        return float("nan")
-    total = buckets[float("inf")]
-    return next(le for le in sorted(buckets) if buckets[le] >= q * total)
+    (from the first byte seen to the last byte sent), for answers with status ``ok`` (service.livestats)."""
+    bounds, cumulative = buckets_from_metrics_text(httpx.get(http + "/metrics", timeout=10).text, methods, ok)
+    bound = quantile_bucket(q, bounds, cumulative)
+    return float("nan") if bound is None else bound
 
 
 async def overload(server: Server, duration_s: float, factor: float, deadline_s: float) -> dict[str, Any]:

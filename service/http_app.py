@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import binascii
 import json
 import logging
 import time
@@ -18,51 +17,24 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from starlette.datastructures import UploadFile
+from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import ApiKeyMiddleware
 from service.demo import install_demo
-from service.errors import BadInput, BadRequest, ServiceError, TooLarge, UnsupportedMediaType
+from service.errors import ServiceError, TooLarge
 from service.limits import BodyBudget
 from service.metrics import CONTENT_TYPE, Metrics
-from service.pipeline import Camera, Detector, Options, detection_json
+from service.parsing import ErrorBody, GraspRequestJSON, error_response, parse_grasp_request, validation_message
+from service.pipeline import Detector, detection_json
+from service.render import render_router
 from service.settings import Settings
 
 log = logging.getLogger("service.access")
 
-FORM_FIELDS = {"rgb", "depth", "top_k", "depth_scale", "camera", "frame_id"}
-
-
-# --------------------------------------------------------------------------- schemas (also the OpenAPI docs)
-
-
-class CameraModel(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    fx: float = Field(gt=0)
-    fy: float = Field(gt=0)
-    cx: float
-    cy: float
-
-
-class GraspRequestJSON(BaseModel):
-    """JSON form of ``POST /v1/grasp``: images base64-encoded."""
-
-    model_config = ConfigDict(extra="forbid")
-    rgb: str = Field(description="base64 PNG/JPEG, 8-bit RGB")
-    depth: str | None = Field(
-        default=None,
-        description="base64 16-bit PNG (mm), float32 TIFF (m) or .npy. May be left out when the model's card "
-        'says "depth": "optional" (GET /v1/models): the model then runs on an empty depth channel, the answer '
-        'has "depth_used": false and every pose is null; with a "required" model, leaving it out is a 422',
-    )
-    top_k: int = Field(default=5, description="how many grasps to return")
-    depth_scale: float | None = Field(default=None, gt=0, description="metres per stored depth unit")
-    camera: CameraModel | None = Field(default=None, description="pinhole intrinsics; adds each grasp's 3-D pose")
-    frame_id: str = Field(default="", max_length=256, description="echoed in each pose")
+# --------------------------------------------------------------------------- response schemas (the OpenAPI docs)
 
 
 class PoseOut(BaseModel):
@@ -101,19 +73,6 @@ class GraspResponse(BaseModel):
     categories: list[CategoryOut]
     timing_ms: dict[str, float]
     depth_used: bool = Field(description="true when the request sent depth; false when the model ran without it")
-
-
-class ErrorDetail(BaseModel):
-    code: str
-    message: str
-
-
-class ErrorBody(BaseModel):
-    error: ErrorDetail
-
-
-def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
 
 
 # --------------------------------------------------------------------------- ASGI middleware
@@ -195,101 +154,6 @@ class AccessMiddleware:
             )
 
 
-# --------------------------------------------------------------------------- request parsing
-
-
-def _b64(value: str, what: str) -> bytes:
-    try:
-        return binascii.a2b_base64(value, strict_mode=True)
-    except (binascii.Error, ValueError):
-        raise BadRequest(f"{what}: not valid base64") from None
-
-
-def _validation_message(exc: ValidationError | RequestValidationError) -> str:
-    parts = []
-    for e in exc.errors()[:5]:
-        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body") or "body"
-        parts.append(f"{loc}: {e.get('msg', 'invalid')}")
-    return "; ".join(parts)
-
-
-async def _parse_json(request: Request) -> tuple[bytes, bytes | None, Options]:
-    body = await request.body()
-    try:
-        req = GraspRequestJSON.model_validate_json(body)
-    except ValidationError as exc:
-        if any(e.get("type") == "json_invalid" for e in exc.errors()):
-            raise BadRequest("request body is not valid JSON") from None
-        raise BadInput(_validation_message(exc)) from None
-    cam = Camera(**req.camera.model_dump()) if req.camera else None
-    opts = Options(top_k=req.top_k, depth_scale=req.depth_scale, camera=cam, frame_id=req.frame_id)
-    return _b64(req.rgb, "rgb"), None if req.depth is None else _b64(req.depth, "depth"), opts
-
-
-def form_number(value: Any, name: str, kind: type) -> Any:
-    if not isinstance(value, str):
-        raise BadInput(f"{name} must be a plain form field")
-    try:
-        return kind(value)
-    except ValueError:
-        raise BadInput(f"{name} must be a {kind.__name__}, got {value[:40]!r}") from None
-
-
-async def _parse_form(request: Request) -> tuple[bytes, bytes | None, Options]:
-    form = await request.form(max_files=2, max_fields=len(FORM_FIELDS), max_part_size=64 * 1024)
-    try:
-        unknown = set(form.keys()) - FORM_FIELDS
-        if unknown:
-            raise BadInput(
-                f"unknown form fields: {', '.join(sorted(unknown))} (allowed: {', '.join(sorted(FORM_FIELDS))})"
-            )
-        files: dict[str, bytes] = {}
-        for name in ("rgb", "depth"):
-            f = form.get(name)
-            if f is None:
-                if name == "depth":  # whether the model may go without is the pipeline's call (its card)
-                    continue
-                raise BadInput(f"{name}: missing file")
-            if not isinstance(f, UploadFile):
-                raise BadInput(f"{name} must be sent as a file part (with a filename)")
-            files[name] = await f.read()
-        top_k = form_number(form.get("top_k", "5"), "top_k", int)
-        ds = form.get("depth_scale")
-        depth_scale = None if ds is None else form_number(ds, "depth_scale", float)
-        if depth_scale is not None and not depth_scale > 0:
-            raise BadInput("depth_scale must be a positive number")
-        cam = None
-        if (raw_cam := form.get("camera")) is not None:
-            if not isinstance(raw_cam, str):
-                raise BadInput("camera must be a JSON form field {fx, fy, cx, cy}")
-            try:
-                cm = CameraModel.model_validate_json(raw_cam)
-            except ValidationError as exc:
-                raise BadInput("camera: " + _validation_message(exc)) from None
-            cam = Camera(**cm.model_dump())
-        frame_id = form.get("frame_id", "")
-        if not isinstance(frame_id, str) or len(frame_id) > 256:
-            raise BadInput("frame_id must be a string of at most 256 characters")
-        return files["rgb"], files.get("depth"), Options(top_k, depth_scale, cam, frame_id)
-    finally:
-        await form.close()
-
-
-async def parse_grasp_request(request: Request) -> tuple[bytes, bytes | None, Options]:
-    """The body of ``POST /v1/grasp`` (and of every endpoint that takes the same request): multipart or JSON.
-
-    Depth is ``None`` where the request left it out.
-    """
-    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if ctype == "multipart/form-data":
-        return await _parse_form(request)
-    if ctype == "application/json":
-        return await _parse_json(request)
-    raise UnsupportedMediaType(
-        f"content type {ctype or '(none)'!r} is not supported; send multipart/form-data or application/json"
-    )
-
-
 # --------------------------------------------------------------------------- the app
 
 
@@ -319,7 +183,7 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         metrics.rejected.labels("bad_input").inc()
-        return error_response(422, "bad_input", _validation_message(exc))
+        return error_response(422, "bad_input", validation_message(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -340,6 +204,7 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
 
     json_schema = GraspRequestJSON.model_json_schema(ref_template="#/components/schemas/{model}")
     json_defs = json_schema.pop("$defs", {})
+    json_schema["properties"]["top_k"]["default"] = settings.default_top_k
     form_schema = {
         "type": "object",
         "required": ["rgb"],
@@ -351,7 +216,7 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
                 "description": "16-bit PNG (mm), float32 TIFF (m), .npy. May be left out when the model's card says "
                 '"depth": "optional" (then "depth_used" is false and poses are null); else a 422',
             },
-            "top_k": {"type": "integer", "default": 5},
+            "top_k": {"type": "integer", "default": settings.default_top_k},
             "depth_scale": {"type": "number"},
             "camera": {"type": "string", "description": 'JSON {"fx", "fy", "cx", "cy"}'},
             "frame_id": {"type": "string"},
@@ -377,10 +242,13 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
         # Refuse before reading and parsing the body: under overload, parsing bodies only to refuse them
         # would keep the event loop busy and delay every other connection.
         detector.admit()
-        rgb, depth, opts = await parse_grasp_request(request)
-        det = await detector.detect(
-            rgb, depth, opts, detector.deadline(arrived=getattr(request.state, "arrived", None))
-        )
+        deadline = detector.deadline(arrived=getattr(request.state, "arrived", None))
+
+        async def run_blocking(fn: Any, *args: Any) -> Any:
+            return await detector.offload(fn, *args, deadline=deadline)
+
+        req = await parse_grasp_request(request, settings.default_top_k, run_blocking)
+        det = await detector.detect(req.rgb, req.depth, req.options, deadline)
         return JSONResponse(detection_json(det, det.model or detector.card))
 
     @app.get("/healthz", summary="Liveness")
@@ -419,6 +287,7 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+    app.include_router(render_router(detector, settings))
     install_demo(app)
     if settings.api_key is not None:
         # Added first, so it runs inside AccessMiddleware: refused calls are still logged and counted.

@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -53,6 +53,7 @@ from service.runtime import ModelLoadError, OnnxRuntime, Outputs, Runtime
 from service.settings import Settings
 
 log = logging.getLogger("service.pipeline")
+T = TypeVar("T")
 
 #: An image as sent: encoded bytes (PNG/JPEG/TIFF/.npy) or raw pixels ``(H, W[, C])``.
 ImageIn = bytes | npt.NDArray[Any]
@@ -106,6 +107,8 @@ class Detection:
     depth_used: bool = True
     #: the card of the model that answered (after a reload it may differ from the detector's current one)
     model: ModelCard | None = None
+    #: the decoded RGB image, only when :meth:`Detector.detect` was asked to keep it (``keep_image``)
+    image: U8 | None = None
 
     @property
     def corners(self) -> FloatArray:
@@ -246,13 +249,31 @@ def detection_json(det: Detection, card: ModelCard) -> dict[str, Any]:
 
 
 @dataclass
+class _Ranked:
+    params: FloatArray
+    scores: FloatArray
+    categories: list[tuple[str, float]]
+    poses: list[Pose | None] | None
+    seconds: float
+
+
+@dataclass
 class _Prepared:
     tensor: F32
     box: CropBox
     depth: F32
     decode_s: float
     preprocess_s: float
+    rgb: U8 | None = None  # kept for the caller (Detector.detect keep_image)
     result: BatchResult | None = None  # set when the model already ran inline (see MicroBatcher.try_inline)
+    ranked: _Ranked | None = None  # and then its grasps too, in the same thread
+
+
+def _before_deadline(deadline: float, fn: Callable[..., T], *args: Any) -> T:
+    if time.monotonic() >= deadline:
+        # Waited too long for a thread: running now would only spend CPU that fresh requests need.
+        raise DeadlineExceeded("the request deadline passed before its work could start")
+    return fn(*args)
 
 
 class Detector:
@@ -278,7 +299,11 @@ class Detector:
         self.metrics = metrics or Metrics()
         self._workers = settings.cpu_threads(settings.preprocess_workers)
         self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="preprocess")
+        # Ranking and poses after a batch: their own threads, so that a finished inference does not queue
+        # behind every decode waiting for the pool (the event loop does none of it).
+        self._post_pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="postprocess")
         self._upstream = 0
+        self._side = 0  # other work of admitted requests on the pool (Detector.offload)
         self.batcher = MicroBatcher(
             runtime.predict,
             max_batch_size=settings.max_batch_size,
@@ -383,6 +408,7 @@ class Detector:
                 await self._warmup
         await self.batcher.close()
         self._pool.shutdown(wait=False, cancel_futures=True)
+        self._post_pool.shutdown(wait=False, cancel_futures=True)
 
     def deadline(self, client_remaining_s: float | None = None, arrived: float | None = None) -> float:
         """Absolute deadline (``time.monotonic()``) for a request that arrived at ``arrived`` (default: now).
@@ -399,7 +425,46 @@ class Detector:
     @property
     def waiting(self) -> int:
         """Requests admitted and not yet being worked on: waiting for a decode thread or for inference."""
-        return max(0, self._upstream - self._workers) + self.batcher.depth
+        return max(0, self._upstream + self._side - self._workers) + self.batcher.depth
+
+    async def offload(self, fn: Callable[..., T], *args: Any, deadline: float) -> T:
+        """``fn(*args)`` on the decode pool, counted by :meth:`admit` as waiting work, at most until ``deadline``.
+
+        For the CPU-bound steps of a request outside :meth:`detect` (parsing a JSON body, a depth preview,
+        drawing a result), so that they share the pool, the admission and the deadline of detection and
+        never run on the event loop. Raises :class:`DeadlineExceeded` past the deadline.
+        """
+        try:
+            return await self._on_pool("_side", deadline, _before_deadline, deadline, fn, *args)  # type: ignore[no-any-return]
+        except TimeoutError:
+            raise DeadlineExceeded("the request deadline passed before its work finished") from None
+
+    async def _on_pool(self, counter: str, deadline: float, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)`` on the decode pool, waited for at most until ``deadline`` (``TimeoutError``).
+
+        ``counter`` (``_upstream`` or ``_side``) counts the job from submission until its thread is done with
+        it, not until its caller stops waiting: a job that outlives its caller (a wedged model) still
+        occupies a thread, and admission must keep seeing it.
+        """
+        loop = asyncio.get_running_loop()
+        setattr(self, counter, getattr(self, counter) + 1)
+
+        def uncount() -> None:
+            setattr(self, counter, getattr(self, counter) - 1)
+
+        def done(_: object) -> None:
+            with contextlib.suppress(RuntimeError):  # the loop is closed: nothing is counted any more
+                loop.call_soon_threadsafe(uncount)
+
+        try:
+            job = self._pool.submit(fn, *args)
+        except BaseException:
+            uncount()
+            raise
+        # Added before wrap_future's own callback, so the count drops before the caller resumes (the batcher
+        # reads it to decide whether anything is still being decoded).
+        job.add_done_callback(done)
+        return await asyncio.wait_for(asyncio.wrap_future(job), max(0.0, deadline - time.monotonic()))
 
     def admit(self) -> None:
         """Raise :class:`Overloaded` when ``max_queue`` requests are already waiting.
@@ -418,7 +483,9 @@ class Detector:
             raise BadInput(f"top_k must be between 1 and {self.settings.max_top_k}, got {top_k}")
         return top_k
 
-    def _prepare(self, rgb: ImageIn, depth: ImageIn | None, opts: Options, deadline: float, rt: Runtime) -> _Prepared:
+    def _prepare(
+        self, rgb: ImageIn, depth: ImageIn | None, opts: Options, deadline: float, rt: Runtime, keep_image: bool
+    ) -> _Prepared:
         # Runs on a pool thread.
         if time.monotonic() >= deadline:
             # Waited too long for a decode thread: decoding now would only spend CPU that fresh requests need.
@@ -428,18 +495,34 @@ class Detector:
         t1 = time.perf_counter()
         tensor, box = preprocess(rgb_a, depth_a, rt.spec)
         t2 = time.perf_counter()
-        prep = _Prepared(tensor, box, depth_a, t1 - t0, t2 - t1)
+        prep = _Prepared(tensor, box, depth_a, t1 - t0, t2 - t1, rgb=rgb_a if keep_image else None)
         # Alone in the pipeline (no other request decoding, none queued): nothing to batch with, so
         # run the model here rather than hand over to the batcher's thread and back.
         if self._upstream <= 1:
             prep.result = self.batcher.try_inline(tensor, deadline, rt.predict)
+            if prep.result is not None:
+                prep.ranked = self._rank(prep.result, prep, opts, rt, depth is not None)
         return prep
 
-    async def detect(self, rgb: ImageIn, depth: ImageIn | None, opts: Options, deadline: float) -> Detection:
+    @staticmethod
+    def _rank(res: BatchResult, prep: _Prepared, opts: Options, rt: Runtime, depth_used: bool) -> _Ranked:
+        # Runs on a pool thread: a dense head's decoding (local maxima, NMS) is milliseconds of numpy.
+        t0 = time.perf_counter()
+        params, scores, cats = rank(res.outputs, prep.box, rt.card, opts.top_k)
+        poses: list[Pose | None] | None = None
+        if opts.camera is not None:
+            # Without depth there is nothing to back-project: every pose is null, not a guess.
+            poses = grasp_poses(params, prep.depth, opts.camera, opts.frame_id) if depth_used else [None] * len(params)
+        return _Ranked(params, scores, cats, poses, time.perf_counter() - t0)
+
+    async def detect(
+        self, rgb: ImageIn, depth: ImageIn | None, opts: Options, deadline: float, keep_image: bool = False
+    ) -> Detection:
         """The whole pipeline for one request; raises :class:`service.errors.ServiceError` subclasses.
 
         ``depth=None``: none was sent; allowed when the model's card says ``"depth": "optional"``
         (the answer then has ``depth_used`` false and no poses), else :class:`BadInput`.
+        ``keep_image``: the decoded RGB comes back in :attr:`Detection.image` (to draw on it).
         """
         if self._draining:
             raise NotReady("the server is shutting down")
@@ -451,48 +534,45 @@ class Detector:
         self.admit()
         self.metrics.inflight.inc()
         try:
-            return await self._detect(rgb, depth, opts, deadline)
+            return await self._detect(rgb, depth, opts, deadline, keep_image)
         finally:
             self.metrics.inflight.dec()
 
-    async def _detect(self, rgb: ImageIn, depth: ImageIn | None, opts: Options, deadline: float) -> Detection:
+    async def _detect(
+        self, rgb: ImageIn, depth: ImageIn | None, opts: Options, deadline: float, keep_image: bool
+    ) -> Detection:
         t_start = time.perf_counter()
         rt = self.runtime  # this request's model from start to end, whatever a reload does meanwhile
         depth_used = depth is not None
         check_depth_sent(rt.card, depth_used)
-        self._upstream += 1
+        loop = asyncio.get_running_loop()
         try:
-            job = asyncio.get_running_loop().run_in_executor(self._pool, self._prepare, rgb, depth, opts, deadline, rt)
             # At most until the deadline: the model may run inline in that thread (and a session can wedge).
-            prep = await asyncio.wait_for(job, max(0.0, deadline - time.monotonic()))
+            prep = await self._on_pool("_upstream", deadline, self._prepare, rgb, depth, opts, deadline, rt, keep_image)
         except TimeoutError:
             raise DeadlineExceeded("the request deadline passed before decoding and inference finished") from None
-        finally:
-            self._upstream -= 1
         res = prep.result or await self.batcher.submit(prep.tensor, deadline, rt.predict)
-        t_post = time.perf_counter()
-        params, scores, cats = rank(res.outputs, prep.box, rt.card, opts.top_k)
-        poses: list[Pose | None] | None = None
-        if opts.camera is not None:
-            # Without depth there is nothing to back-project: every pose is null, not a guess.
-            poses = grasp_poses(params, prep.depth, opts.camera, opts.frame_id) if depth_used else [None] * len(params)
+        ranked = prep.ranked
+        if ranked is None:
+            ranked = await loop.run_in_executor(self._post_pool, self._rank, res, prep, opts, rt, depth_used)
         t_end = time.perf_counter()
         timing_s = {
             "decode": prep.decode_s,
             "preprocess": prep.preprocess_s,
             "queue_wait": res.queue_s,
             "inference": res.inference_s,
-            "postprocess": t_end - t_post,
+            "postprocess": ranked.seconds,
         }
         self.metrics.observe_stages(timing_s)
         timing_ms = {k: round(v * 1000.0, 3) for k, v in timing_s.items()}
         timing_ms["total"] = round((t_end - t_start) * 1000.0, 3)
         return Detection(
-            params=params,
-            scores=scores,
-            categories=cats,
-            poses=poses,
+            params=ranked.params,
+            scores=ranked.scores,
+            categories=ranked.categories,
+            poses=ranked.poses,
             timing_ms=timing_ms,
             model=rt.card,
             depth_used=depth_used,
+            image=prep.rgb,
         )

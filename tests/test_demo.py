@@ -5,8 +5,12 @@ The browser end-to-end test is in ``tests/test_demo_browser.py``.
 
 from __future__ import annotations
 
+import ast
 import re
+import socket
+import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -14,13 +18,15 @@ import httpx
 import numpy as np
 import pytest
 
-from service.demo import STATIC_DIR, LiveStats, compare, histogram_quantile, install_demo, take_snapshot
+from service.demo import STATIC_DIR, install_demo
 from service.draw import OPENING_COLOUR, PLATE_COLOUR, draw_grasps
+from service.livestats import LiveStats, compare, histogram_quantile, take_snapshot
 from service.metrics import Metrics
 from service.pipeline import decode_images
 from service.runtime import OnnxRuntime
+from tests.conftest import REPO
 from tests.service_harness import ServerThread, png, scene, server_settings
-from tests.tiny_model import LABELS, make_model
+from tests.tiny_model import LABELS, GatedRuntime, make_model
 
 
 @pytest.fixture(scope="module")
@@ -262,3 +268,101 @@ def test_openapi_documents_the_render_endpoint(client: httpx.Client) -> None:
     assert "image/png" in render["responses"]["200"]["content"]
     assert {"multipart/form-data", "application/json"} <= set(render["requestBody"]["content"])
     assert "/demo/stats" in spec["paths"] and "/" not in spec["paths"]
+
+
+# --------------------------------------------------------------------------- same admission and deadline as /v1/grasp
+
+
+def test_render_and_depth_preview_are_refused_at_capacity_like_v1_grasp(
+    model_path: Path, images: tuple[bytes, bytes, np.ndarray]
+) -> None:
+    settings = server_settings(max_batch_delay_ms=0, max_queue=1, preprocess_workers=1)
+    rt = GatedRuntime(OnnxRuntime(model_path, settings))
+    with ServerThread(settings, rt) as srv, ThreadPoolExecutor(4) as pool:
+        url = srv.http_url
+        rt.gate.clear()
+        rt.entered.clear()
+        try:
+            held = pool.submit(httpx.post, url + "/v1/grasp", files=files(images[0], images[1]), timeout=30)
+            assert rt.entered.wait(10)
+            queued = pool.submit(httpx.post, url + "/v1/grasp", files=files(images[0], images[1]), timeout=30)
+            deadline = time.monotonic() + 10
+            while srv.server.detector.waiting < 1:
+                assert time.monotonic() < deadline, "the second request never queued"
+                time.sleep(0.005)
+            # max_queue 1 is reached: all three endpoints refuse before reading a body, alike.
+            for path, body in (
+                ("/v1/grasp", files(images[0], images[1])),
+                ("/v1/grasp/render", files(images[0], images[1])),
+                ("/demo/depth", {"depth": ("d.png", images[1])}),
+            ):
+                resp = httpx.post(url + path, files=body, timeout=30)
+                assert resp.status_code == 503, (path, resp.text)
+                assert resp.headers["retry-after"] == "1" and resp.json()["error"]["code"] == "overloaded"
+        finally:
+            rt.gate.set()
+        assert held.result().status_code == 200 and queued.result().status_code == 200
+
+
+def test_render_is_refused_before_its_body_and_depth_preview_shares_the_pool_and_deadline(
+    model_path: Path, images: tuple[bytes, bytes, np.ndarray]
+) -> None:
+    settings = server_settings(max_batch_delay_ms=0, max_queue=1, preprocess_workers=1, request_timeout_ms=2000)
+    rt = GatedRuntime(OnnxRuntime(model_path, settings))
+    with ServerThread(settings, rt) as srv, ThreadPoolExecutor(4) as pool:
+        url = srv.http_url
+        rt.gate.clear()
+        rt.entered.clear()
+        try:
+            # One request holds the only decode thread (the model runs inline there, held by the gate).
+            held = pool.submit(httpx.post, url + "/v1/grasp", files=files(images[0], images[1]), timeout=30)
+            assert rt.entered.wait(10)
+            # A depth preview now waits for that thread, as detection would, and ends at its deadline
+            # (before, it decoded on Starlette's own threads at once, outside admission and deadline).
+            t0 = time.monotonic()
+            resp = httpx.post(url + "/demo/depth", files={"depth": ("d.png", images[1])}, timeout=30)
+            assert resp.status_code == 504, resp.text
+            assert time.monotonic() - t0 < 5.0
+            # Fill the queue; a render that sends its headers and only part of its body is refused at once,
+            # without waiting for the rest (before, its body was read and decoded first).
+            queued = pool.submit(httpx.post, url + "/v1/grasp", files=files(images[0], images[1]), timeout=30)
+            deadline = time.monotonic() + 10
+            while srv.server.detector.waiting < 1:
+                assert time.monotonic() < deadline, "the second request never queued"
+                time.sleep(0.005)
+            body, ctype = _multipart(files(images[0], images[1]))
+            with socket.create_connection(("127.0.0.1", srv.server.http_port), timeout=20) as s:
+                head = b"POST /v1/grasp/render HTTP/1.1\r\nhost: x\r\ncontent-type: %s\r\ncontent-length: %d\r\n\r\n"
+                s.sendall(head % (ctype.encode(), len(body)) + body[: len(body) // 3])
+                answer = s.recv(65536)
+            assert answer.startswith(b"HTTP/1.1 503"), answer[:300]
+        finally:
+            rt.gate.set()
+        assert held.result().status_code in (200, 504) and queued.result().status_code in (200, 504)
+
+
+def _multipart(fields: dict[str, tuple[str, bytes]]) -> tuple[bytes, str]:
+    req = httpx.Request("POST", "http://x/", files=fields)
+    return req.read(), req.headers["content-type"]
+
+
+# --------------------------------------------------------------------------- one job per module
+
+
+def test_request_parsing_has_one_home_and_nothing_imports_the_http_app_back() -> None:
+    # service/demo.py imported service.http_app (at call time) for the request parsing, which http_app,
+    # importing demo, installs: a circle. Now parsing lives in service.parsing, imported by both.
+    importers = []
+    for py in sorted((REPO / "service").glob("*.py")):
+        for node in ast.walk(ast.parse(py.read_text(encoding="utf-8"))):
+            names = []
+            if isinstance(node, ast.ImportFrom):
+                names = [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            if any(n == "service.http_app" for n in names):
+                importers.append(py.name)
+    assert importers == ["server.py"], importers
+    soak = (REPO / "bench" / "soak.py").read_text()
+    # The benchmark uses the service's own quantile estimator instead of a copy of it.
+    assert "from service.livestats import" in soak and "text_string_to_metric_families" not in soak

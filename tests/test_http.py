@@ -345,3 +345,20 @@ def test_listener_disables_nagle(server: ServerThread) -> None:
     assert uv is not None
     socks = [s for srv in uv.servers for s in srv.sockets]
     assert socks and all(s.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) for s in socks)
+
+
+def test_default_top_k_comes_from_the_settings(model_path: Path, images: tuple[bytes, bytes, Any, Any]) -> None:
+    settings = server_settings(default_top_k=2)
+    with ServerThread(settings, OnnxRuntime(model_path, settings)) as srv, httpx.Client(base_url=srv.http_url) as c:
+        form = c.post("/v1/grasp", **multipart(images[0], images[1]), timeout=20)
+        assert form.status_code == 200 and len(form.json()["grasps"]) == 2
+        js = c.post("/v1/grasp", json={"rgb": b64(images[0]), "depth": b64(images[1])}, timeout=20)
+        assert js.status_code == 200 and len(js.json()["grasps"]) == 2
+        asked = c.post("/v1/grasp", json={"rgb": b64(images[0]), "depth": b64(images[1]), "top_k": 4}, timeout=20)
+        assert len(asked.json()["grasps"]) == 4
+        render = c.post("/v1/grasp/render", **multipart(images[0], images[1]), timeout=20)
+        assert render.headers["x-grasp-count"] == "2"
+        spec = c.get("/openapi.json").json()
+        body = spec["paths"]["/v1/grasp"]["post"]["requestBody"]["content"]
+        assert body["multipart/form-data"]["schema"]["properties"]["top_k"]["default"] == 2
+        assert body["application/json"]["schema"]["properties"]["top_k"]["default"] == 2

@@ -2,19 +2,26 @@
 
 from __future__ import annotations
 
+import asyncio
+import base64
 import contextlib
 import io
 import json
 import math
+import threading
+import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import pytest
+from starlette.requests import Request
 
 from service.card import load_card
 from service.errors import BadInput, TooLarge
-from service.pipeline import Camera, decode_images, grasp_poses, prepare, rank
+from service.parsing import parse_grasp_request
+from service.pipeline import Camera, Detector, Options, decode_images, grasp_poses, prepare, rank
 from service.runtime import ModelLoadError, OnnxRuntime
 from service.settings import Settings
 from tests.service_harness import png, scene
@@ -115,3 +122,83 @@ def test_corrupted_images_are_bad_input_never_a_crash() -> None:
                 # TooLarge is a BadInput too; any other exception fails the test.
                 with contextlib.suppress(BadInput):
                     decode_images(*args)
+
+
+class ThreadRecordingCard:
+    """The real card, recording the threads that ask for its preprocessing spec: :func:`rank` does, per request."""
+
+    def __init__(self, card: Any) -> None:
+        self._card = card
+        self.threads: set[str] = set()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._card, name)
+
+    def spec(self) -> Any:
+        self.threads.add(threading.current_thread().name)
+        return self._card.spec()
+
+
+class RecordingRuntime:
+    """A real runtime under a :class:`ThreadRecordingCard`, with a gate that can hold its batches."""
+
+    def __init__(self, inner: OnnxRuntime) -> None:
+        self.inner = inner
+        self.card: Any = ThreadRecordingCard(inner.card)
+        self.spec = inner.spec
+        self.gate = threading.Event()
+        self.gate.set()
+
+    def predict(self, batch: np.ndarray) -> dict[str, np.ndarray]:
+        self.gate.wait(10)
+        return self.inner.predict(batch)
+
+
+def test_ranking_and_poses_run_off_the_event_loop(tmp_path: Path) -> None:
+    settings = Settings(intra_op_threads=1, preprocess_workers=2, max_batch_delay_ms=0)
+    rt = RecordingRuntime(OnnxRuntime(make_model(tmp_path, "multigrasp", LABELS), settings))
+    rgb, depth = scene()
+    opts = Options(top_k=3, camera=Camera(600.0, 600.0, 320.0, 240.0))
+    loop_thread: list[str] = []
+
+    async def main() -> None:
+        det = Detector(rt, settings)  # type: ignore[arg-type]
+        await det.start()
+        await det.wait_ready()
+        loop_thread.append(threading.current_thread().name)
+        far = time.monotonic() + 30
+        # Alone: inline in the decode thread. Then three at once with the model held: batched, ranked after.
+        one = await det.detect(png(rgb), png(depth), opts, far)
+        rt.gate.clear()
+        jobs = [asyncio.ensure_future(det.detect(png(rgb), png(depth), opts, far)) for _ in range(3)]
+        await asyncio.sleep(0.2)
+        rt.gate.set()
+        many = await asyncio.gather(*jobs)
+        await det.close()
+        assert len(one.params) == 3 and all(len(d.params) == 3 and d.poses for d in many)
+        assert det.batcher.batches_run >= 2
+
+    asyncio.run(main())
+    assert rt.card.threads, "rank never asked for the spec: the check looks in the wrong place"
+    assert loop_thread[0] not in rt.card.threads, rt.card.threads
+    assert any(t.startswith("postprocess") for t in rt.card.threads), rt.card.threads
+
+
+def test_json_bodies_are_parsed_through_run_blocking() -> None:
+    body = json.dumps({"rgb": base64.b64encode(b"x" * 30).decode(), "top_k": 3}).encode()
+    calls: list[str] = []
+
+    async def run_blocking(fn: Any, *args: Any) -> Any:
+        calls.append(fn.__name__)
+        return await asyncio.to_thread(fn, *args)
+
+    async def receive() -> dict[str, Any]:
+        return {"type": "http.request", "body": body, "more_body": False}
+
+    async def main() -> Any:
+        scope = {"type": "http", "method": "POST", "headers": [(b"content-type", b"application/json")]}
+        return await parse_grasp_request(Request(scope, receive), 5, run_blocking)
+
+    req = asyncio.run(main())
+    assert calls == ["parse_json_body"]  # the whole parse, base64 included, off the loop
+    assert req.rgb == b"x" * 30 and req.depth is None and req.options.top_k == 3
