@@ -26,7 +26,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from export.images import find_records, network_inputs
 from export.onnx_export import DEFAULT_OPSET, ExportError, export_onnx
@@ -59,6 +59,33 @@ def jsonable(value: Any) -> Any:
     if value is None or isinstance(value, bool | int | float | str):
         return value
     return str(value)
+
+
+def portable(value: Any, repo: Path | None = None) -> Any:
+    """``value`` with this machine's absolute paths made relative to the repository (``../shared/...``).
+
+    A card travels with its model to other machines: it names data by relative path or name only.
+    """
+    repo = (repo or Path(__file__).resolve().parents[1]).resolve()
+    if isinstance(value, dict):
+        return {k: portable(v, repo) for k, v in value.items()}
+    if isinstance(value, list):
+        return [portable(v, repo) for v in value]
+    if isinstance(value, str):
+        for root, rel in ((str(repo) + "/", ""), (str(repo.parent) + "/", "../")):
+            value = value.replace(root, rel)
+        return value
+    return value
+
+
+def depth_requirement(ckpt: dict[str, Any]) -> Literal["required", "optional"]:
+    """``"optional"`` for a model trained to work without depth (depth dropout, or RGB-only views), else
+    ``"required"``."""
+    train = ckpt.get("train") or {}
+    data = " ".join(checkpoint_datasets(ckpt))
+    if float(train.get("depth_dropout") or 0.0) > 0 or "crops:" in data:
+        return "optional"
+    return "required"
 
 
 def spec_of(ckpt: dict[str, Any]) -> PreprocessSpec:
@@ -116,18 +143,21 @@ def build_card(
     if int(cfg.get("num_classes", 0)) != len(categories):
         raise ExportError(f"checkpoint has num_classes={cfg.get('num_classes')} but {len(categories)} category labels")
     data = jsonable(ckpt.get("data") or {})
-    training = {
-        "config": jsonable(cfg),
-        "epoch": jsonable(ckpt.get("epoch")),
-        "datasets": data.get("datasets", []),
-        "command": data.get("command"),
-        "data": data,
-        "metrics": jsonable(ckpt.get("metrics") or {}),
-    }
+    training = portable(
+        {
+            "config": jsonable(cfg),
+            "epoch": jsonable(ckpt.get("epoch")),
+            "datasets": data.get("datasets", []),
+            "command": data.get("command"),
+            "data": data,
+            "train": jsonable(ckpt.get("train") or {}),
+            "metrics": jsonable(ckpt.get("metrics") or {}),
+        }
+    )
     evaluation: dict[str, Any] = {}
     cv = cross_validation if cross_validation is not None else (ckpt.get("metrics") or {}).get("cross_validation")
     if cv:
-        evaluation["cross_validation"] = jsonable(cv)
+        evaluation["cross_validation"] = portable(jsonable(cv))
     return ModelCard(
         name=name,
         version=version,
@@ -135,6 +165,7 @@ def build_card(
         backbone=str(cfg["backbone"]),
         head=str(cfg["head"]),
         grid=int(cfg["grid"]) if cfg["head"] == "multigrasp" else None,
+        depth=depth_requirement(ckpt),
         categories=categories,
         preprocess=spec.to_dict(),
         onnx=onnx_info,

@@ -43,6 +43,7 @@ class ModelCard(BaseModel):
     backbone: str
     head: str
     grid: int | None = None
+    depth: Literal["required", "optional"] = "required"
     categories: list[str] = Field(default_factory=list)
     preprocess: dict[str, Any]
     onnx: OnnxInfo

@@ -22,7 +22,8 @@ import numpy.typing as npt
 
 from service.geometry import FloatArray, decode_angle
 
-HEADS = ("direct", "multigrasp")
+HEADS = ("direct", "multigrasp", "dense")
+DENSE_CHANNELS = 5
 GRASP_VALUES = 6
 
 
@@ -72,7 +73,54 @@ def decode_grasps(
         if top_k is not None:
             order = order[:top_k]
         return params[order], scores[order]
+    if head == "dense":
+        return decode_dense(g, input_size, top_k)
     raise ValueError(f"unknown head {head!r}; valid heads: {', '.join(HEADS)}")
+
+
+def decode_dense(
+    maps: npt.ArrayLike, input_size: int, top_k: int | None = None, nms_radius: int = 2, min_quality: float = 0.0
+) -> tuple[FloatArray, FloatArray]:
+    """``(5, H, W)`` ``[quality, cos 2t, sin 2t, w, h]`` maps -> ranked grasps at the local maxima of quality.
+
+    Peaks are pixels that equal the maximum of their ``(2r + 1)^2`` window and reach ``min_quality``;
+    a peak within ``r`` pixels of a better one (ties: the first in raster order) is suppressed.
+    Map pixel ``(i, j)`` lies at network pixel ``((j + 0.5) s - 0.5, (i + 0.5) s - 0.5)``, ``s = input / W``.
+    """
+    m = np.asarray(maps, dtype=np.float64)
+    if m.ndim != 3 or m.shape[0] != DENSE_CHANNELS or m.shape[1] != m.shape[2]:
+        raise ValueError(f"dense head output must have shape (5, S, S), got {m.shape}")
+    q = np.where(np.isfinite(m[0]), m[0], -np.inf)
+    r = max(0, int(nms_radius))
+    padded = np.pad(q, r, constant_values=-np.inf)
+    side = q.shape[0]
+    window = np.lib.stride_tricks.sliding_window_view(padded, (2 * r + 1, 2 * r + 1)).max(axis=(-2, -1))
+    cand = np.flatnonzero(((q >= window) & (q >= min_quality) & np.isfinite(q)).ravel())
+    order = cand[np.argsort(-q.ravel()[cand], kind="stable")]
+    keep: list[int] = []
+    for idx in order:
+        i, j = divmod(int(idx), side)
+        if all(max(abs(i - ki), abs(j - kj)) > r for ki, kj in (divmod(k, side) for k in keep)):
+            keep.append(int(idx))
+            if top_k is not None and len(keep) >= top_k:
+                break
+    if not keep:
+        return np.zeros((0, 5)), np.zeros(0)
+    rows, cols = np.divmod(np.asarray(keep), side)
+    stride = input_size / side
+    v = m[:, rows, cols]  # (5, K)
+    theta = decode_angle(v[2], v[1])
+    params = np.stack(
+        [
+            (cols + 0.5) * stride - 0.5,
+            (rows + 0.5) * stride - 0.5,
+            theta,
+            np.maximum(v[4], 0.0) * input_size,
+            np.maximum(v[3], 0.0) * input_size,
+        ],
+        axis=-1,
+    )
+    return params, q[rows, cols]
 
 
 def decode_categories(

@@ -40,6 +40,9 @@ DEFAULT_MAX_PIXELS = 4096 * 4096
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 DEPTH_MEAN, DEPTH_STD = 0.5, 0.25
+# TensorFlow Lite's EfficientNet-Lite inputs: (x - 127) / 128 on every channel, x in 0..255.
+TFLITE_MEAN, TFLITE_STD = 127.0 / 255.0, 128.0 / 255.0
+NORMALIZATIONS = ("imagenet", "tflite")
 
 
 class ImageDecodeError(ValueError):
@@ -75,7 +78,13 @@ class PreprocessSpec:
         return 3 if self.layout == "rgd" else 4
 
     @classmethod
-    def for_layout(cls, layout: str, **kw: Any) -> PreprocessSpec:
+    def for_layout(cls, layout: str, normalization: str = "imagenet", **kw: Any) -> PreprocessSpec:
+        """``imagenet``: ImageNet mean/std for colour, 0.5/0.25 for depth; ``tflite``: (x - 127) / 128 for all."""
+        if normalization not in NORMALIZATIONS:
+            raise ValueError(f"unknown normalization {normalization!r}; valid: {', '.join(NORMALIZATIONS)}")
+        n = 3 if layout == "rgd" else 4
+        if normalization == "tflite":
+            return cls(layout=layout, mean=(TFLITE_MEAN,) * n, std=(TFLITE_STD,) * n, **kw)
         if layout == "rgbd":
             return cls(layout=layout, mean=(*IMAGENET_MEAN, DEPTH_MEAN), std=(*IMAGENET_STD, DEPTH_STD), **kw)
         return cls(layout=layout, **kw)

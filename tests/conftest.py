@@ -10,6 +10,7 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 CORNELL = SHARED_DATA / "cornell"
 JACQUARD = SHARED_DATA / "jacquard"
+CROPS = SHARED_DATA / "cornell-crops"
 
 
 @pytest.fixture(scope="session")
@@ -24,3 +25,10 @@ def jacquard_root() -> Path:
     if not (JACQUARD / "Samples").is_dir():
         pytest.skip(f"real Jacquard data not found at {JACQUARD}")
     return JACQUARD
+
+
+@pytest.fixture(scope="session")
+def crops_root() -> Path:
+    if not (CROPS / "02").is_dir():
+        pytest.skip(f"real cornell-crops data not found at {CROPS}")
+    return CROPS

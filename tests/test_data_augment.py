@@ -109,3 +109,19 @@ def test_augment_is_deterministic_and_keeps_grasps_inside(sample: Sample) -> Non
         _, g = augment(sample, np.random.default_rng(_), SPEC, AugmentConfig(max_translation=50))
         centres = g.mean(axis=1)
         assert len(g) >= 1 and ((centres >= -0.5) & (centres < 223.5)).all()
+
+
+def test_depth_dropout_empties_the_depth_channel(cornell_root: Path) -> None:
+    from training.data.augment import AugmentConfig, augment
+    from training.data.cornell import find_cornell
+    from training.data.records import load_sample
+
+    s = load_sample(find_cornell(cornell_root)[0])
+    spec = PreprocessSpec()
+    never = [augment(s, np.random.default_rng(i), spec, AugmentConfig(depth_dropout=0.0))[0] for i in range(4)]
+    always = [augment(s, np.random.default_rng(i), spec, AugmentConfig(depth_dropout=1.0))[0] for i in range(4)]
+    assert all(x[..., 2].any() for x in never)
+    assert not any(x[..., 2].any() for x in always)
+    # The colour channels and the labels are the same draw either way.
+    for a, b in zip(never, always, strict=True):
+        np.testing.assert_array_equal(a[..., :2], b[..., :2])

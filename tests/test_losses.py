@@ -1,11 +1,13 @@
-"""The paper's losses: random picks, MultiGrasp coordinate masking (a gradient test), classification."""
+"""The losses: MultiGrasp's fixed cell targets and masking (gradient tests), the dense maps, direct, classification."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from training.losses import direct_loss, encode_targets, grasp_loss, multigrasp_loss, multigrasp_targets
+from service.geometry import params_to_corners
+from training.dense_targets import dense_targets
+from training.losses import dense_loss, direct_loss, encode_targets, grasp_loss, multigrasp_loss, multigrasp_targets
 
 
 def test_multigrasp_coordinates_masked_outside_ground_truth_cells() -> None:
@@ -33,28 +35,42 @@ def test_multigrasp_coordinates_masked_outside_ground_truth_cells() -> None:
     assert parts["coords"] > 0 and parts["heatmap"] > 0
 
 
-def test_multigrasp_targets_place_grasp_in_its_cell() -> None:
-    gt = torch.tensor([[[100.0, 50.0, 0.5, 14.0, 28.0]]])
-    heat, values = multigrasp_targets(gt, torch.tensor([1]), 7, 140)
-    assert heat.sum() == 1 and heat[0, 2, 5] == 1  # x=100 -> 5.0 cells, y=50 -> 2.5 cells
-    np.testing.assert_allclose(
-        values[0, :, 2, 5].numpy(), [0.0, 0.5, 0.1, 0.2, np.sin(1.0), np.cos(1.0)], rtol=1e-5, atol=1e-6
-    )
-
-
-def test_multigrasp_picks_at_most_five() -> None:
-    # Ten grasps in ten distinct cells: each call marks exactly five, not always the same five.
+def test_every_ground_truth_cell_is_marked_not_a_random_few() -> None:
+    # Ten grasps in ten distinct cells: all ten are marked, every time (the old loss marked five at random).
     xs = torch.arange(10, dtype=torch.float32) * 20 + 10
     gt = torch.stack(
         [xs, torch.full_like(xs, 10.0), torch.zeros(10), torch.full((10,), 5.0), torch.full((10,), 5.0)], 1
     )
-    gen = torch.Generator().manual_seed(0)
-    seen = set()
-    for _ in range(10):
-        heat, _ = multigrasp_targets(gt[None], torch.tensor([10]), 10, 200, generator=gen)
-        assert heat.sum() == 5
-        seen.add(tuple(heat[0, 0].nonzero().flatten().tolist()))
-    assert len(seen) > 1
+    heat, cell, vals = multigrasp_targets(gt[None], torch.tensor([10]), 10, 200)
+    assert heat.sum() == 10 and heat[0, 0].sum() == 10
+    assert cell.shape == (10,) and vals.shape == (10, 6)
+
+
+def test_targets_in_cell_units() -> None:
+    gt = torch.tensor([[[100.0, 50.0, 0.5, 14.0, 28.0]]])
+    heat, cell, vals = multigrasp_targets(gt, torch.tensor([1]), 7, 140)
+    assert heat.sum() == 1 and heat[0, 2, 5] == 1  # x=100 -> 5.0 cells, y=50 -> 2.5 cells
+    assert int(cell[0]) == 2 * 7 + 5
+    # h, w: 14 / 140 * 7 = 0.7 and 1.4 cells.
+    np.testing.assert_allclose(vals[0].numpy(), [0.0, 0.5, 0.7, 1.4, np.sin(1.0), np.cos(1.0)], rtol=1e-5, atol=1e-6)
+
+
+def test_a_cell_with_two_grasps_trains_towards_the_nearest_one() -> None:
+    # Both grasps lie in cell (0, 0) of a 7 x 7 grid on 140 px. A prediction equal to the second grasp has
+    # zero coordinate loss and no coordinate gradient: the cell is not pulled towards an average of the two.
+    gt = torch.tensor([[[5.0, 5.0, 0.0, 4.0, 8.0], [15.0, 15.0, 1.0, 4.0, 8.0]]])
+    count = torch.tensor([2])
+    second = encode_targets(gt[0, 1], 140)
+    pred = torch.zeros(1, 7, 7, 7)
+    pred[0, 1:, 0, 0] = torch.stack([second[0] * 7, second[1] * 7, second[2], second[3], second[4], second[5]])
+    pred.requires_grad_(True)
+    loss, parts = multigrasp_loss(pred, gt, count, 140)
+    assert float(parts["coords"]) < 1e-10
+    loss.backward()
+    assert pred.grad is not None and float(pred.grad[0, 1:, 0, 0].abs().max()) < 1e-6
+    # The same for the first grasp, whichever order the rows come in: the target is fixed, never drawn.
+    flipped, _ = multigrasp_loss(pred.detach(), gt.flip(1), count, 140)
+    assert float(flipped) == float(loss.detach())
 
 
 def test_direct_loss_picks_one_random_grasp() -> None:
@@ -75,11 +91,41 @@ def test_classification_term_and_unknown_labels() -> None:
     assert parts["class"] == 0.0
 
 
-def test_two_grasps_in_one_cell_give_a_stable_target() -> None:
-    # Both grasps lie in cell (0, 0); whichever order they are drawn in, the first listed one is the target.
-    gt = torch.tensor([[[5.0, 5.0, 0.0, 4.0, 8.0], [15.0, 15.0, 1.0, 4.0, 8.0]]])
-    gen = torch.Generator().manual_seed(0)
-    for _ in range(10):
-        heat, values = multigrasp_targets(gt, torch.tensor([2]), 7, 140, generator=gen)
-        assert heat.sum() == 1
-        np.testing.assert_allclose(values[0, :2, 0, 0].numpy(), [0.25, 0.25], atol=1e-6)
+def test_dense_targets_mark_the_centre_third_with_the_grasp_values() -> None:
+    # One grasp at the centre of a 224 px input, angle 0, opening 60 px, jaw 20 px; maps at stride 4 (56 x 56).
+    corners = params_to_corners(np.array([[111.5, 111.5, 0.0, 20.0, 60.0]]))
+    t = dense_targets([corners, np.zeros((0, 4, 2))], 224, 56)
+    assert t.shape == (2, 6, 56, 56) and t[1].sum() == 0
+    q = t[0, 0]
+    rows, cols = np.nonzero(q)
+    # The centre third: 20 px of opening along x (5 map px), the full 20 px jaw along y (5 map px).
+    assert 4 <= cols.max() - cols.min() + 1 <= 6 and 4 <= rows.max() - rows.min() + 1 <= 6
+    assert q[27:29, 27:29].all()
+    np.testing.assert_allclose(t[0, 1][q > 0], 1.0)  # cos 2t
+    np.testing.assert_allclose(t[0, 2][q > 0], 0.0, atol=1e-7)  # sin 2t
+    np.testing.assert_allclose(t[0, 3][q > 0], np.log(60 / 224), rtol=1e-6)
+    np.testing.assert_allclose(t[0, 4][q > 0], np.log(20 / 224), rtol=1e-6)
+
+
+def test_dense_targets_keep_a_thin_grasp() -> None:
+    corners = params_to_corners(np.array([[50.0, 80.0, 0.7, 1.0, 3.0]]))
+    t = dense_targets([corners], 224, 56)
+    assert t[0, 0].sum() >= 1 and t[0, 0, round(80.5 / 4 - 0.5), round(50.5 / 4 - 0.5)] == 1
+
+
+def test_dense_loss_masks_angle_and_size_to_grasp_pixels() -> None:
+    corners = params_to_corners(np.array([[111.5, 111.5, 0.3, 20.0, 60.0]]))
+    targets = torch.from_numpy(dense_targets([corners], 224, 56))
+    raw = torch.zeros(1, 5, 56, 56, requires_grad=True)
+    _, parts = dense_loss(raw, targets)
+    assert parts["quality"] > 0 and parts["angle"] > 0 and parts["size"] > 0
+    total, _ = dense_loss(raw, targets)
+    total.backward()
+    assert raw.grad is not None
+    off = targets[0, 5] == 0
+    assert torch.all(raw.grad[0, 1:, off] == 0) and torch.all(raw.grad[0, 0] != 0)
+    # The perfect prediction has no angle or size error.
+    perfect = targets[:, :5].clone()
+    perfect[:, 0] = torch.where(targets[:, 0] > 0, 20.0, -20.0)
+    _, best = dense_loss(perfect, targets)
+    assert float(best["angle"]) < 1e-12 and float(best["size"]) < 1e-12 and float(best["quality"]) < 1e-6

@@ -13,21 +13,14 @@ from training.data.augment import AugmentConfig
 from training.data.cornell import find_cornell
 from training.data.records import GraspRecord
 from training.data.synthetic import generate
+from training.evaluation import evaluate
 from training.features import cache_features, feature_batches
+from training.loop import TrainConfig, fit, train_one_epoch
 from training.losses import LossWeights
 from training.models import ModelConfig, build_head, build_model, load_checkpoint, read_checkpoint
-from training.train import (
-    GraspViews,
-    TrainConfig,
-    evaluate,
-    fit,
-    freeze,
-    get_args_parser,
-    load_samples,
-    main,
-    make_optimizer,
-    train_one_epoch,
-)
+from training.optim import freeze, make_optimizer
+from training.train import get_args_parser, main
+from training.views import GraspViews, collate, load_samples
 
 
 @pytest.fixture(scope="module")
@@ -162,3 +155,24 @@ def test_training_views_are_drawn_per_epoch_and_view(records4: list[GraspRecord]
     assert not np.array_equal(img_a, img_b) and not np.allclose(corners_a.mean(1)[0], corners_t.mean(1)[0])
     train.epoch = 1
     assert not np.array_equal(train.view(0)[0], img_a)  # a new epoch draws new views
+
+
+def test_dense_head_overfits_four_images(records4: list[GraspRecord]) -> None:
+    # Frozen pretrained encoder (eval mode), the dense decoder trained on the test-time views: every image's
+    # top grasp (the quality map's highest peak, decoded by the service's own decoder) must become correct.
+    torch.manual_seed(0)
+    mcfg = ModelConfig(head="dense", input_size=96, head_channels=32)
+    model = build_model(mcfg)
+    freeze(model.backbone)
+    views = GraspViews(load_samples(records4), mcfg.preprocess_spec(), [], train=False)
+    batch = next(iter(torch.utils.data.DataLoader(views, batch_size=4, collate_fn=collate)))
+    opt = make_optimizer(model.head.parameters(), TrainConfig(lr=5e-3, optimizer="adamw", weight_decay=0.0))
+    gen = torch.Generator().manual_seed(0)
+    first = None
+    for epoch in range(150):
+        m = train_one_epoch(model, [batch], opt, "dense", 96, LossWeights(), gen, epoch, frozen=model.backbone)
+        first = first or m["train_loss"]
+    assert m["train_loss"] < 0.3 * first
+    ev = evaluate(model, [batch], "dense", 96, [])
+    assert ev["images"] == 4
+    assert ev["correct"] == [True] * 4, ev

@@ -21,13 +21,14 @@ COMMON = [
 ]  # fmt: skip
 NAN_ON_RANK_1 = r"""
 import os, sys
+import training.loop as loop
 import training.train as tt
-real = tt.grasp_loss
+real = loop.grasp_loss
 def nan_loss(*args, **kwargs):
     loss, parts = real(*args, **kwargs)
     return loss * float("nan"), parts
 if os.environ["RANK"] == "1":
-    tt.grasp_loss = nan_loss  # only rank 1's loss is NaN; rank 0's stays finite
+    loop.grasp_loss = nan_loss  # only rank 1's loss is NaN; rank 0's stays finite
 tt.main(tt.get_args_parser().parse_args(sys.argv[1:]))
 """
 

@@ -14,7 +14,7 @@ Modes:
   every image) are computed once (:mod:`training.features`); every fold and
   model kind then trains only its head on them.
 * ``finetune``: every fold trains the whole network from images
-  (:func:`training.train.fit`); the only choice for the random-init AlexNet.
+  (:func:`training.loop.fit`); the only choice for the random-init AlexNet.
 
 Writes ``cv.json`` and ``cv.md`` into ``--out`` and prints the table.
 """
@@ -35,34 +35,28 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch.utils.data import DataLoader
 
+from service.preprocess import NORMALIZATIONS
 from training.data.records import GraspRecord
 from training.data.splits import SPLITS, kfold
+from training.evaluation import evaluate
 from training.features import FeatureCache, cache_features, feature_batches
+from training.loop import TrainConfig, fit, train_one_epoch
 from training.losses import LossWeights
-from training.models import BACKBONES, GraspNet, ModelConfig, build_head, build_model
-from training.train import (
-    OPTIMIZERS,
-    GraspViews,
-    TrainConfig,
-    categories_of,
-    evaluate,
-    fit,
-    freeze,
-    load_samples,
-    make_optimizer,
-    make_scheduler,
-    set_threads,
-    train_one_epoch,
-)
+from training.models import BACKBONES, GraspNet, ModelConfig, build_head, build_model, load_checkpoint
+from training.optim import OPTIMIZERS, freeze, make_optimizer, make_scheduler, set_threads
+from training.precision import PRECISIONS
+from training.views import GraspViews, categories_of, collate, load_samples
 
 MODES = ("cached", "finetune")
-HEAD_KINDS = ("direct", "direct+cls", "multigrasp", "multigrasp+cls")
+HEAD_KINDS = ("direct", "direct+cls", "multigrasp", "multigrasp+cls", "dense")
 KIND_TITLES = {
     "direct": "Direct regression",
     "direct+cls": "Regression + classification",
     "multigrasp": "MultiGrasp",
     "multigrasp+cls": "MultiGrasp + classification",
+    "dense": "Dense (pixel-wise)",
 }
 # Table I of the paper (detection accuracy) and its classification accuracy for regression + classification.
 PAPER = {
@@ -133,6 +127,15 @@ class CVConfig:
     out: str = "runs/cv"
     cache_dir: str = ""  # where cached features are kept between runs ("" = not kept)
     progress: bool = True
+    normalization: str = "imagenet"
+    # finetune mode: start every fold from these weights (pretrained on data no fold tests), speed knobs
+    init: str = ""
+    backbone_lr_scale: float = 1.0
+    precision: str = "fp32"
+    channels_last: bool = True
+    freeze_blocks: int = 0
+    depth_dropout: float = 0.0
+    eval_no_depth: bool = False  # also test every fold with depth removed (an RGB-only camera)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -159,6 +162,7 @@ class CVConfig:
             fc_sizes=list(self.fc_sizes),
             head_channels=self.head_channels,
             head_fc=self.head_fc,
+            normalization=self.normalization,
         )
 
     def train_config(self, out: Path) -> TrainConfig:
@@ -174,8 +178,15 @@ class CVConfig:
             seed=self.seed,
             threads=self.threads,
             out=str(out),
-            progress=False,
+            progress=self.progress,
             plot=False,
+            init=self.init,
+            backbone_lr_scale=self.backbone_lr_scale,
+            precision=self.precision,
+            channels_last=self.channels_last,
+            freeze_blocks=self.freeze_blocks,
+            depth_dropout=self.depth_dropout,
+            validate="last",
         )
 
 
@@ -213,7 +224,14 @@ def fold_result(f: int, n_train: int, ev: dict[str, Any], seconds: float) -> dic
 def summarize(folds: list[dict[str, Any]]) -> dict[str, Any]:
     n = sum(f["test_images"] for f in folds)
     cls = [f for f in folds if f["class_correct"] is not None]
+    no_depth = {}
+    if folds and all("no_depth_correct" in f for f in folds):
+        no_depth = {
+            "no_depth_grasp_accuracy": sum(f["no_depth_correct"] for f in folds) / max(n, 1),
+            "no_depth_fold_accuracies": [f["no_depth_grasp_accuracy"] for f in folds],
+        }
     return {
+        **no_depth,
         "images": n,
         "grasp_accuracy": sum(f["correct"] for f in folds) / max(n, 1),
         "class_accuracy": (sum(f["class_correct"] for f in cls) / max(1, sum(f["test_images"] for f in cls)))
@@ -246,6 +264,10 @@ def run_cached(
     for k in kinds:
         if k.backbone != "efficientnet_lite0":
             raise ValueError(f"--mode cached freezes a pretrained backbone; {k.name} has none: use --mode finetune")
+        if k.head == "dense":
+            raise ValueError(
+                "--mode cached caches one feature map per view; the dense head reads four: use --mode finetune"
+            )
     categories = categories_of(records)
     mcfg0 = cfg.model_config(kinds[0], len(categories))
     spec = mcfg0.preprocess_spec()
@@ -334,6 +356,20 @@ def run_cached(
     return {"results": results, "feature_seconds": feature_seconds, "categories": categories}
 
 
+def test_fold(
+    model: torch.nn.Module, samples: Sequence[Any], mcfg: ModelConfig, categories: Sequence[str], depth: bool
+) -> dict[str, Any]:
+    """The rectangle metric on a fold's test-time views, with depth or as an RGB-only camera sees them."""
+    views = GraspViews(samples, mcfg.preprocess_spec(), categories, False, depth=depth)
+    return evaluate(model, DataLoader(views, batch_size=16, collate_fn=collate), mcfg.head, mcfg.input_size, categories)
+
+
+def _completed_epochs(ckpt: Path) -> int:
+    from training.models import read_checkpoint
+
+    return int(read_checkpoint(ckpt)["epoch"]) if ckpt.is_file() else 0
+
+
 def run_finetune(
     cfg: CVConfig, records: Sequence[GraspRecord], extra: Sequence[GraspRecord], kinds: Sequence[ModelKind]
 ) -> dict[str, Any]:
@@ -350,17 +386,24 @@ def run_finetune(
                 out = Path(cfg.out) / kind.name.replace("/", "_") / split / f"fold{f}"
                 train_records = [records[i] for i in tr] + list(extra)
                 test_records = [records[i] for i in te]
-                m = fit(mcfg, cfg.train_config(out), train_records, test_records, categories if kind.classify else [])
-                ev = {
-                    "images": m["val_images"],
-                    "grasp_accuracy": m["val_grasp_accuracy"],
-                    "class_accuracy": m["val_class_accuracy"],
-                }
-                folds.append(fold_result(f, len(train_records), ev, time.perf_counter() - t1))
-                if ms is None:
-                    from training.models import load_checkpoint
+                fold_cats = categories if kind.classify else []
+                if _completed_epochs(out / "last.pt") < cfg.epochs:
+                    fit(mcfg, cfg.train_config(out), train_records, test_records, fold_cats)
+                else:  # a fold finished by an earlier, interrupted run of the same command
+                    print(
+                        f"{kind.name} {split} fold {f}: trained before, evaluating {out / 'last.pt'}", file=sys.stderr
+                    )
+                model, _ = load_checkpoint(out / "last.pt")
+                test_samples = load_samples(test_records)
 
-                    model, _ = load_checkpoint(out / "last.pt")
+                ev = test_fold(model, test_samples, mcfg, fold_cats, depth=True)
+                result = fold_result(f, len(train_records), ev, time.perf_counter() - t1)
+                if cfg.eval_no_depth:
+                    nd = test_fold(model, test_samples, mcfg, fold_cats, depth=False)
+                    result["no_depth_grasp_accuracy"] = nd["grasp_accuracy"]
+                    result["no_depth_correct"] = round(nd["grasp_accuracy"] * nd["images"])
+                folds.append(result)
+                if ms is None:
                     x = torch.zeros(1, mcfg.in_channels, mcfg.input_size, mcfg.input_size)
                     ms = time_per_image(model, x)
                 print(f"{kind.name} {split} fold {f}: grasp accuracy {ev['grasp_accuracy']:.3f}", file=sys.stderr)
@@ -478,6 +521,14 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--out", default="runs/cv")
     p.add_argument("--cache-dir", default="", help="keep cached features here and reuse them in later runs")
+    p.add_argument("--normalization", default="imagenet", choices=NORMALIZATIONS)
+    p.add_argument("--init", default="", help="finetune: start every fold from this checkpoint (pretrained elsewhere)")
+    p.add_argument("--backbone-lr-scale", type=float, default=1.0, help="finetune: encoder lr / --lr")
+    p.add_argument("--precision", default="fp32", choices=PRECISIONS)
+    p.add_argument("--no-channels-last", action="store_true")
+    p.add_argument("--freeze-blocks", type=int, default=0, help="finetune: freeze the encoder stem and N blocks")
+    p.add_argument("--depth-dropout", type=float, default=0.0, help="finetune: probability a view loses its depth")
+    p.add_argument("--eval-no-depth", action="store_true", help="also test every fold with its depth removed")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -513,6 +564,14 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         out=args.out,
         cache_dir=args.cache_dir,
         progress=not args.no_progress,
+        normalization=args.normalization,
+        init=args.init,
+        backbone_lr_scale=args.backbone_lr_scale,
+        precision=args.precision,
+        channels_last=not args.no_channels_last,
+        freeze_blocks=args.freeze_blocks,
+        depth_dropout=args.depth_dropout,
+        eval_no_depth=args.eval_no_depth,
     )
     command = shlex.join(["grasp-cv", *sys.argv[1:]])
     report = run(cfg, command)

@@ -19,7 +19,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from training.models import save_checkpoint
-from training.train import Batch, GraspViews, collate
+from training.views import Batch, GraspViews, collate
 
 
 @dataclass
@@ -91,7 +91,7 @@ def cache_features(
 def feature_batches(
     cache: FeatureCache, batch_size: int, shuffle: bool, generator: torch.Generator | None = None
 ) -> Iterator[Batch]:
-    """:class:`~training.train.Batch` es of cached features (``x`` float32) for training or evaluating a head."""
+    """:class:`~training.views.Batch` es of cached features (``x`` float32) for training or evaluating a head."""
     n = len(cache)
     order = torch.randperm(n, generator=generator) if shuffle else torch.arange(n)
     for s in range(0, n, batch_size):

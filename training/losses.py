@@ -2,17 +2,16 @@
 
 Ground truth travels as a padded batch: ``gt`` ``(N, M, 5)`` grasps
 ``[x, y, theta, h, w]`` in network-input pixels and ``count`` ``(N,)`` the
-number of valid rows per image (the rest is padding). Picks are random each
-time the loss sees an image, so over the epochs a network sees all of an
-image's grasps without averaging them in one step:
+number of valid rows per image (the rest is padding).
 
-* ``direct``: one random ground-truth grasp per image, squared error on
+* ``direct``: one random ground-truth grasp per image (the paper's), squared error on
   ``[x, y, h, w, sin 2t, cos 2t]`` (positions and sizes as fractions of the
   input side);
-* ``multigrasp``: up to ``max_picks`` (5) random grasps per image; the whole
-  ``G x G`` heatmap is trained (binary cross-entropy on the raw logits, 1 in
-  the cells holding a picked grasp's centre), the six grasp values only in
-  those cells: every other cell's coordinates get no gradient;
+* ``multigrasp``: the whole ``G x G`` heatmap is trained (binary cross-entropy,
+  mean over the cells; 1 in every cell holding a ground-truth centre), the six
+  grasp values only in those cells, each against the ground-truth grasp of the
+  cell nearest its prediction: a fixed target, not a draw that changes per step;
+* ``dense``: per-pixel maps (:func:`dense_loss`, targets from :mod:`training.dense_targets`);
 * classification: cross-entropy, labels ``-1`` (unknown category) ignored.
 """
 
@@ -20,10 +19,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
-MAX_PICKS = 5
+from service.geometry import params_to_corners
+from training.dense_targets import dense_targets
+
+GRASP_VALUES = 6
+
+
+def params_list(gt: torch.Tensor, count: torch.Tensor) -> list[np.ndarray]:
+    """Padded ``gt (N, M, 5)`` + ``count`` -> per image ``(M_i, 4, 2)`` corners (numpy)."""
+    g = gt.detach().double().numpy()
+    return [params_to_corners(g[i, : int(count[i])]) for i in range(g.shape[0])]
 
 
 @dataclass
@@ -80,47 +89,51 @@ def direct_loss(
     return err[has].mean()
 
 
-def multigrasp_targets(
-    gt: torch.Tensor,
-    count: torch.Tensor,
-    grid: int,
-    input_size: int,
-    max_picks: int = MAX_PICKS,
-    generator: torch.Generator | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pick up to ``max_picks`` grasps per image and place them in the grid.
+def cell_assignment(
+    gt: torch.Tensor, count: torch.Tensor, grid: int, input_size: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every valid ground-truth grasp in its grid cell: ``(flat cell index (K,), values (K, 6), image (K,))``.
 
-    Returns ``heat (N, G, G)`` (1.0 where a picked grasp's centre lies) and
-    ``values (N, 6, G, G)`` ``[dx, dy, h, w, sin 2t, cos 2t]`` (valid where
-    ``heat`` is 1): ``dx, dy`` the centre's offset inside its cell in cell
-    units, ``h, w`` fractions of the input side. Two picks in one cell: the lower ground-truth row wins.
+    ``values`` are ``[dx, dy, h, w, sin 2t, cos 2t]``: ``dx, dy`` the centre's offset inside its cell and
+    ``h, w`` in cell units (fractions of the input side times ``grid``), so that all six are of order 1.
+    The flat index is ``(image * grid + row) * grid + col``.
     """
-    n = gt.shape[0]
-    heat = torch.zeros((n, grid, grid), dtype=gt.dtype, device=gt.device)
-    values = torch.zeros((n, 6, grid, grid), dtype=gt.dtype, device=gt.device)
-    if gt.shape[1] == 0:
-        return heat, values
-    index, valid = random_picks(count, gt.shape[1], max_picks, generator)
-    picked = torch.gather(gt, 1, index[:, :, None].expand(-1, -1, 5))  # (N, k, 5)
-    enc = encode_targets(picked, input_size)  # (N, k, 6)
-    u = enc[..., 0] * grid
-    v = enc[..., 1] * grid
+    n, m = gt.shape[0], gt.shape[1]
+    valid = torch.arange(m, device=gt.device)[None, :] < count[:, None]
+    enc = encode_targets(gt, input_size)  # (N, M, 6)
+    u, v = enc[..., 0] * grid, enc[..., 1] * grid
     col = u.floor().clamp(0, grid - 1)
     row = v.floor().clamp(0, grid - 1)
-    cell_vals = torch.stack(
-        [(u - col).clamp(0, 1), (v - row).clamp(0, 1), enc[..., 2], enc[..., 3], enc[..., 4], enc[..., 5]], -1
+    vals = torch.stack(
+        [
+            (u - col).clamp(0, 1),
+            (v - row).clamp(0, 1),
+            enc[..., 2] * grid,
+            enc[..., 3] * grid,
+            enc[..., 4],
+            enc[..., 5],
+        ],
+        -1,
     )
-    b = torch.arange(n, device=gt.device)[:, None].expand_as(col)
-    b, r, c, gi = b[valid], row.long()[valid], col.long()[valid], index[valid]
-    # Two picks in one cell: the ground-truth row listed first wins, so the cell's target does not
-    # flip between draws (which would teach it the average of two grasps, often not a grasp).
-    cell = (b * grid + r) * grid + c
-    first = torch.full((n * grid * grid,), gt.shape[1], dtype=torch.long, device=gt.device)
-    first = first.scatter_reduce(0, cell, gi, reduce="amin")
-    win = gi == first[cell]
-    heat[b, r, c] = 1.0
-    values[b[win], :, r[win], c[win]] = cell_vals[valid][win]
-    return heat, values
+    b = torch.arange(n, device=gt.device)[:, None].expand(n, m)
+    cell = (b * grid + row.long()) * grid + col.long()
+    return cell[valid], vals[valid], b[valid]
+
+
+def multigrasp_targets(
+    gt: torch.Tensor, count: torch.Tensor, grid: int, input_size: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The heatmap target ``heat (N, G, G)`` (1 in every cell holding a ground-truth centre) and the
+    assignment of :func:`cell_assignment` ``(cell (K,), values (K, 6))`` for the coordinates.
+
+    The target of a cell never changes from step to step: it is the set of every ground-truth grasp
+    centred in it, and the loss trains the cell against the member nearest its prediction.
+    """
+    n = gt.shape[0]
+    heat = torch.zeros(n * grid * grid, dtype=gt.dtype, device=gt.device)
+    cell, vals, _ = cell_assignment(gt, count, grid, input_size)
+    heat[cell] = 1.0
+    return heat.view(n, grid, grid), cell, vals
 
 
 def multigrasp_loss(
@@ -129,27 +142,35 @@ def multigrasp_loss(
     count: torch.Tensor,
     input_size: int,
     weights: LossWeights | None = None,
-    max_picks: int = MAX_PICKS,
-    generator: torch.Generator | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """``pred (N, 7, G, G)`` raw -> ``(loss, {"heatmap", "coords"})``.
+    """``pred (N, 7, G, G)`` -> ``(loss, {"heatmap", "coords", "size"})``.
 
-    Heatmap: binary cross-entropy summed over the grid, mean over images.
-    Coordinates: squared error summed over the six values, mean over the
-    cells that hold a picked grasp; zero (and no gradient) elsewhere.
+    Heatmap: binary cross-entropy, mean over all cells. Coordinates: for each cell that holds
+    ground truth, the squared error (summed over the six values, sizes in cell units) to the
+    nearest of its ground-truth grasps; mean over those cells. Other cells' coordinates get no gradient.
+    ``size`` (logged only) is the mean absolute size error of the assigned grasps, in input pixels.
     """
     w = weights or LossWeights()
-    grid = pred.shape[-1]
-    heat, values = multigrasp_targets(gt.to(pred.dtype), count, grid, input_size, max_picks, generator)
-    n = pred.shape[0]
-    heat_loss = F.binary_cross_entropy_with_logits(pred[:, 0], heat, reduction="sum") / max(n, 1)
-    cells = heat > 0
-    if bool(cells.any()):
-        diff = (pred[:, 1:] - values) ** 2  # (N, 6, G, G)
-        coord_loss = diff.permute(0, 2, 3, 1)[cells].sum(dim=1).mean()
+    n, _, grid, _ = pred.shape
+    gt = gt.to(pred.dtype)
+    heat, cell, vals = multigrasp_targets(gt, count, grid, input_size)
+    heat_loss = F.binary_cross_entropy_with_logits(pred[:, 0].float(), heat.float())
+    if cell.numel():
+        # The head outputs sizes as fractions of the input side (service.decode); compare them in cell units.
+        unit = torch.tensor([1.0, 1.0, grid, grid, 1.0, 1.0], dtype=pred.dtype, device=pred.device)
+        flat = pred[:, 1:].permute(0, 2, 3, 1).reshape(-1, GRASP_VALUES) * unit  # (N G G, 6)
+        err = ((flat[cell] - vals) ** 2).sum(dim=1)  # (K,)
+        best = torch.full((n * grid * grid,), float("inf"), dtype=err.dtype, device=err.device)
+        best = best.scatter_reduce(0, cell, err, reduce="amin", include_self=True)
+        cells = torch.unique(cell)
+        coord_loss = best[cells].mean()
+        with torch.no_grad():
+            size_err = (flat[cell][:, 2:4] - vals[:, 2:4]).abs().mean() * input_size / grid
     else:
         coord_loss = pred[:, 1:].sum() * 0.0
-    return w.heatmap * heat_loss + w.coords * coord_loss, {"heatmap": heat_loss.detach(), "coords": coord_loss.detach()}
+        size_err = coord_loss.detach()
+    total = w.heatmap * heat_loss + w.coords * coord_loss
+    return total, {"heatmap": heat_loss.detach(), "coords": coord_loss.detach(), "size_px": size_err}
 
 
 def classification_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -176,13 +197,41 @@ def grasp_loss(
         total = w.coords * direct_loss(out["grasp"], gt.to(out["grasp"].dtype), count, input_size, generator)
         parts["grasp"] = float(total.detach())
     elif head == "multigrasp":
-        total, mg = multigrasp_loss(out["grasp"], gt, count, input_size, w, generator=generator)
+        total, mg = multigrasp_loss(out["grasp"], gt, count, input_size, w)
         parts.update({k: float(v) for k, v in mg.items()})
+    elif head == "dense":
+        raw = out["dense_raw"]
+        targets = torch.from_numpy(dense_targets(params_list(gt, count), input_size, raw.shape[-1]))
+        total, dn = dense_loss(raw, targets, w)
+        parts.update({k: float(v) for k, v in dn.items()})
     else:
-        raise ValueError(f"unknown head {head!r}; valid heads: direct, multigrasp")
+        raise ValueError(f"unknown head {head!r}; valid heads: direct, multigrasp, dense")
     if "class_logits" in out and labels is not None:
         cls = classification_loss(out["class_logits"], labels)
         parts["class"] = float(cls.detach())
         total = total + w.classification * cls
     parts["loss"] = float(total.detach())
     return total, parts
+
+
+def dense_loss(
+    raw: torch.Tensor, targets: torch.Tensor, weights: LossWeights | None = None
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``raw (N, 5, H, W)`` (quality logit, cos, sin, log w, log h) against :func:`~training.dense_targets`.
+
+    Quality: binary cross-entropy, mean over every pixel. Angle (cos, sin) and log sizes: squared
+    error and smooth L1, mean over the pixels that hold a grasp (the mask), so the size error is
+    not diluted by the empty background.
+    """
+    w = weights or LossWeights()
+    raw = raw.float()
+    q_loss = F.binary_cross_entropy_with_logits(raw[:, 0], targets[:, 0])
+    mask = targets[:, 5] > 0
+    if bool(mask.any()):
+        m = mask[:, None].expand(-1, 2, -1, -1)
+        angle = ((raw[:, 1:3] - targets[:, 1:3]) ** 2)[m].mean() * 2
+        size = F.smooth_l1_loss(raw[:, 3:5][m], targets[:, 3:5][m], beta=0.25) * 2
+    else:
+        angle = size = raw[:, 1:].sum() * 0.0
+    total = w.heatmap * q_loss + w.coords * (angle + size)
+    return total, {"quality": q_loss.detach(), "angle": angle.detach(), "size": size.detach()}

@@ -32,7 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service.preprocess import F32, U8, CropBox, PreprocessSpec, center_crop_box, crop_resize
-from training.data.records import Corners, Sample
+from training.data.records import RGB_ONLY_SOURCES, Corners, Sample
 
 Affine = npt.NDArray[np.float64]  # (2, 3)
 
@@ -53,9 +53,10 @@ class RGBD(NamedTuple):
 class AugmentConfig:
     """The paper's augmentation: translate up to ``max_translation`` px in x and y, rotate by any angle."""
 
-    max_translation: float = 50.0
+    max_translation: float = 50.0  # pixels of a 320 px crop (Cornell's test crop); scaled to other crop sizes
     max_rotation: float = float(np.pi)  # radians; the angle is uniform in [-max_rotation, max_rotation)
     tries: int = 10  # redraw the transform this often when no grasp centre stays inside the crop
+    depth_dropout: float = 0.0  # probability that a view's depth is removed (a camera without depth)
 
 
 @dataclass(frozen=True)
@@ -146,9 +147,19 @@ def centres_inside(grasps: npt.ArrayLike, size: int) -> npt.NDArray[np.bool_]:
 # --------------------------------------------------------------------------- training and test views
 
 
-def sample_params(rng: np.random.Generator, cfg: AugmentConfig = AugmentConfig()) -> AugmentParams:
-    """Draw one random transform: ``dx, dy`` uniform in ``[-t, t]``, angle uniform in ``[-r, r)``."""
-    dx, dy = rng.uniform(-cfg.max_translation, cfg.max_translation, size=2)
+REFERENCE_CROP = 320  # the Cornell test crop side that max_translation is given in
+
+
+def sample_params(
+    rng: np.random.Generator, cfg: AugmentConfig = AugmentConfig(), crop_side: int = REFERENCE_CROP
+) -> AugmentParams:
+    """Draw one random transform: ``dx, dy`` uniform in ``[-t, t]``, angle uniform in ``[-r, r)``.
+
+    ``t`` is ``max_translation`` scaled from a 320 px crop to ``crop_side``, so the shift is the same
+    fraction of the view whatever the image size.
+    """
+    t = cfg.max_translation * crop_side / REFERENCE_CROP
+    dx, dy = rng.uniform(-t, t, size=2)
     angle = rng.uniform(-cfg.max_rotation, cfg.max_rotation)
     return AugmentParams(float(dx), float(dy), float(angle))
 
@@ -159,8 +170,22 @@ def augment_matrix(params: AugmentParams, height: int, width: int) -> Affine:
     return compose(translation_matrix(params.dx, params.dy), rotation_matrix(params.angle, center))
 
 
+def view_box(sample: Sample, spec: PreprocessSpec) -> CropBox:
+    """The crop that makes a sample's network view: the test-time centre crop, or, for a view that is
+    already cropped to the serving scale (``cornell-crops``), the whole image."""
+    h, w = sample.rgb.shape[:2]
+    if sample.record.source in RGB_ONLY_SOURCES:
+        return CropBox(0, 0, min(h, w), spec.input_size)
+    return center_crop_box(h, w, spec)
+
+
+def drop_depth(image: RGBD, grasps: npt.ArrayLike) -> tuple[RGBD, Corners]:
+    """The same view as a camera without depth sees it: every depth pixel invalid (0)."""
+    return RGBD(image.rgb, np.zeros_like(image.depth)), np.asarray(grasps, dtype=np.float64).copy()
+
+
 def apply_augment(
-    image: RGBD, grasps: npt.ArrayLike, params: AugmentParams, spec: PreprocessSpec
+    image: RGBD, grasps: npt.ArrayLike, params: AugmentParams, spec: PreprocessSpec, box: CropBox | None = None
 ) -> tuple[U8, Corners]:
     """Rotate and translate, then the test-time centre crop and resize. All grasps are kept.
 
@@ -168,7 +193,7 @@ def apply_augment(
     cropping, at a third of the cost on 640 x 480), which is then resized by ``crop_resize``.
     """
     h, w = image.shape
-    box = center_crop_box(h, w, spec)
+    box = box or center_crop_box(h, w, spec)
     m = compose(translation_matrix(-box.x0, -box.y0), augment_matrix(params, h, w))
     moved, g = warp(image, grasps, m, size=(box.side, box.side))
     return crop(moved, g, CropBox(0, 0, box.side, box.out_size), spec)
@@ -184,9 +209,14 @@ def augment(
     used and the result may hold no grasp).
     """
     image = RGBD(sample.rgb, sample.depth)
+    grasps: npt.ArrayLike = sample.grasps
+    # The coin is always drawn, so a view's transform is the same draw whatever the dropout rate.
+    if rng.random() < cfg.depth_dropout:
+        image, grasps = drop_depth(image, grasps)
+    box = view_box(sample, spec)
     out: tuple[U8, Corners] | None = None
     for _ in range(max(1, cfg.tries)):
-        x, g = apply_augment(image, sample.grasps, sample_params(rng, cfg), spec)
+        x, g = apply_augment(image, grasps, sample_params(rng, cfg, box.side), spec, box)
         keep = centres_inside(g, spec.input_size)
         out = (x, g[keep])
         if keep.any() or len(g) == 0:
@@ -195,10 +225,15 @@ def augment(
     return out
 
 
-def test_view(sample: Sample, spec: PreprocessSpec) -> tuple[U8, Corners]:
-    """The test-time view: centre crop and resize only, never placed using the labels. All grasps are kept."""
-    h, w = sample.rgb.shape[:2]
-    return crop(RGBD(sample.rgb, sample.depth), sample.grasps, center_crop_box(h, w, spec), spec)
+def test_view(sample: Sample, spec: PreprocessSpec, depth: bool = True) -> tuple[U8, Corners]:
+    """The test-time view: centre crop and resize only, never placed using the labels. All grasps are kept.
+
+    ``depth=False``: as a camera without depth would send it (:func:`drop_depth`).
+    """
+    image, grasps = RGBD(sample.rgb, sample.depth), sample.grasps
+    if not depth:
+        image, grasps = drop_depth(image, grasps)
+    return crop(image, grasps, view_box(sample, spec), spec)
 
 
 test_view.__test__ = False  # type: ignore[attr-defined]  # not a pytest test despite the name

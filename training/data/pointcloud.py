@@ -16,7 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service.preprocess import F32
-from training.data.records import DatasetError
+from training.data.errors import DatasetError
 
 CORNELL_SHAPE = (480, 640)  # (height, width)
 

@@ -27,18 +27,20 @@ import numpy as np
 import numpy.typing as npt
 
 from service.preprocess import F32, U8, clean_depth
+from training.data.errors import DatasetError
+from training.data.pointcloud import read_pcd_depth
+
+__all__ = ["DatasetError", "GraspRecord", "Sample", "load_depth", "load_sample"]
 
 log = logging.getLogger(__name__)
 
-CORNELL_FORMAT_SOURCES = ("cornell", "synthetic")
+CORNELL_FORMAT_SOURCES = ("cornell", "synthetic", "cornell-crops")
+#: sources whose images are RGB only, already cropped and resized to the network input (``cornell-crops``)
+RGB_ONLY_SOURCES = ("cornell-crops",)
 JACQUARD_FORMAT_SOURCES = ("jacquard",)
 SOURCES = CORNELL_FORMAT_SOURCES + JACQUARD_FORMAT_SOURCES
 
 Corners = npt.NDArray[np.float64]
-
-
-class DatasetError(ValueError):
-    """A dataset file is missing, unreadable or malformed. The message names the file."""
 
 
 @dataclass(frozen=True)
@@ -171,11 +173,12 @@ def load_depth(record: GraspRecord, shape: tuple[int, int]) -> F32:
 
     ``shape`` is the RGB image's ``(height, width)``, which a point cloud's pixel indices refer to.
     """
+    if record.source in RGB_ONLY_SOURCES:
+        # No depth was recorded: every pixel invalid, which preprocessing turns into an empty depth channel.
+        return np.zeros(shape, np.float32)
     if record.depth_path is not None:
         return read_depth_tiff(record.depth_path)
     if record.pcd_path is not None:
-        from training.data.pointcloud import read_pcd_depth
-
         return read_pcd_depth(record.pcd_path, shape)
     raise DatasetError(f"{record.rgb_path}: no depth file (neither a depth TIFF nor a point cloud) for this image")
 

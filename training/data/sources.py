@@ -4,6 +4,7 @@ A spec is one of
 
 * ``cornell:PATH``: the Cornell layout under ``PATH`` (:func:`~training.data.cornell.find_cornell`);
 * ``jacquard:PATH``: the Jacquard layout under ``PATH`` (:func:`~training.data.jacquard.find_jacquard`);
+* ``crops:PATH``: RGB-only Cornell views at the serving scale (:func:`~training.data.crops.find_crops`);
 * ``synthetic:N`` or ``synthetic:N:SEED``: ``N`` synthetic images (seed 0 by
   default), generated once into a cache folder (``$GRASP_CACHE_DIR``, else
   ``~/.cache/grasp-detect``) and reused; the same ``N`` and seed give the same files;
@@ -17,10 +18,11 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from training.data.cornell import find_cornell
+from training.data.crops import find_crops
 from training.data.jacquard import find_jacquard
 from training.data.records import DatasetError, GraspRecord
 
-KINDS = ("cornell", "jacquard", "synthetic")
+KINDS = ("cornell", "jacquard", "crops", "synthetic")
 SYNTHETIC_MARKER = "synthetic.json"
 
 
@@ -33,7 +35,7 @@ def default_cache_dir() -> Path:
 
 
 def detect_layout(path: str | Path) -> str:
-    """``"cornell"``, ``"jacquard"`` or ``"synthetic"`` (Cornell layout written by ``grasp-synth``) for a folder."""
+    """``"cornell"``, ``"jacquard"``, ``"crops"`` or ``"synthetic"`` (Cornell layout written by ``grasp-synth``)."""
     root = Path(path)
     if not root.is_dir():
         raise DatasetError(f"{root}: not a directory")
@@ -41,6 +43,8 @@ def detect_layout(path: str | Path) -> str:
         return "synthetic"
     has_cornell = next(root.rglob("pcd*r.png"), None) is not None
     has_jacquard = next(root.rglob("*_RGB.png"), None) is not None
+    if not has_cornell and not has_jacquard and next(root.rglob("pcd*c*r.jpg"), None) is not None:
+        return "crops"
     if has_cornell and has_jacquard:
         raise DatasetError(
             f"{root}: holds both Cornell and Jacquard images; name one with cornell:PATH or jacquard:PATH"
@@ -57,6 +61,8 @@ def discover(path: str | Path) -> list[GraspRecord]:
     layout = detect_layout(path)
     if layout == "jacquard":
         return find_jacquard(path)
+    if layout == "crops":
+        return find_crops(path)
     return find_cornell(path, source=layout)
 
 
@@ -79,6 +85,8 @@ def parse_source(spec: str, cache_dir: str | Path | None = None) -> list[GraspRe
             return find_cornell(rest)
         if kind == "jacquard":
             return find_jacquard(rest)
+        if kind == "crops":
+            return find_crops(rest)
         parts = rest.split(":")
         try:
             n = int(parts[0])
@@ -92,7 +100,7 @@ def parse_source(spec: str, cache_dir: str | Path | None = None) -> list[GraspRe
         return discover(spec)
     raise ValueError(
         f"bad data spec {spec!r}: expected one of {', '.join(k + ':...' for k in KINDS)} "
-        "(cornell:PATH, jacquard:PATH, synthetic:N[:SEED]) or an existing folder"
+        "(cornell:PATH, jacquard:PATH, crops:PATH, synthetic:N[:SEED]) or an existing folder"
     )
 
 

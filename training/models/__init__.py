@@ -22,7 +22,8 @@ from torch import nn
 from service.decode import HEADS
 from service.preprocess import LAYOUTS, PreprocessSpec
 from training.models.alexnet import AlexNetFeatures, alexnet_feature_size
-from training.models.efficientnet import EfficientNetLite0Features, efficientnet_feature_size
+from training.models.dense import DenseHead
+from training.models.efficientnet import EfficientNetLite0Features, EfficientNetLite0Pyramid, efficientnet_feature_size
 from training.models.heads import ConvMultiGraspHead, FCHead
 
 BACKBONES = ("alexnet", "efficientnet_lite0")
@@ -53,6 +54,7 @@ class ModelConfig:
     lrn: bool = True
     head_channels: int = 64
     head_fc: int = 512
+    normalization: str = "imagenet"  # input normalisation (service.preprocess.NORMALIZATIONS)
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
@@ -61,6 +63,8 @@ class ModelConfig:
             raise ValueError(f"unknown head {self.head!r}; valid heads: {', '.join(HEADS)}")
         if self.layout not in LAYOUTS:
             raise ValueError(f"unknown layout {self.layout!r}; valid layouts: {', '.join(LAYOUTS)}")
+        if self.head == "dense" and self.backbone != "efficientnet_lite0":
+            raise ValueError("the dense head needs the efficientnet_lite0 encoder's multi-scale features")
         if self.num_classes < 0 or self.grid < 1 or self.input_size < 32:
             raise ValueError("num_classes must be >= 0, grid >= 1 and input_size >= 32")
         self.fc_sizes = [int(v) for v in self.fc_sizes]
@@ -74,7 +78,7 @@ class ModelConfig:
 
     def preprocess_spec(self) -> PreprocessSpec:
         """The preprocessing this network expects (stored as the checkpoint's ``preprocess`` entry)."""
-        return PreprocessSpec.for_layout(self.layout, input_size=self.input_size)
+        return PreprocessSpec.for_layout(self.layout, self.normalization, input_size=self.input_size)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], **overrides: Any) -> ModelConfig:
@@ -100,6 +104,9 @@ class GraspNet(nn.Module):
 
 def build_backbone(cfg: ModelConfig) -> tuple[nn.Module, int, int]:
     """The backbone, its output channels and its output side for ``cfg.input_size``."""
+    if cfg.head == "dense":
+        pyramid = EfficientNetLite0Pyramid(cfg.in_channels, cfg.input_size, cfg.pretrained)
+        return pyramid, pyramid.out_channels, efficientnet_feature_size(cfg.input_size)
     if cfg.backbone == "alexnet":
         bb = AlexNetFeatures(cfg.in_channels, cfg.alexnet_width, cfg.lrn)
         return bb, bb.out_channels, alexnet_feature_size(cfg.input_size)
@@ -108,6 +115,8 @@ def build_backbone(cfg: ModelConfig) -> tuple[nn.Module, int, int]:
 
 
 def build_head(cfg: ModelConfig, channels: int, side: int) -> nn.Module:
+    if cfg.head == "dense":
+        return DenseHead(EfficientNetLite0Pyramid.CHANNELS, cfg.head_channels, cfg.num_classes)
     if cfg.backbone == "alexnet":
         # The paper: three fully connected layers for every output kind.
         return FCHead(channels, side, cfg.head, cfg.num_classes, cfg.grid, tuple(cfg.fc_sizes), cfg.dropout)

@@ -9,6 +9,7 @@ gets a fourth input channel initialised from the mean of the three RGB ones.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from efficientnet_lite_pytorch import EfficientNet
@@ -63,3 +64,38 @@ class EfficientNetLite0Features(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net.extract_features(x)
+
+
+class EfficientNetLite0Pyramid(EfficientNetLite0Features):
+    """``(N, C, S, S)`` -> the encoder's features at strides 4, 8, 16 and 32 (24, 40, 112, 320 channels).
+
+    The 1280-channel head convolution is not run: a dense decoder reads the last block's 320 channels.
+    """
+
+    STRIDES = (4, 8, 16, 32)
+    CHANNELS = (24, 40, 112, 320)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:  # type: ignore[override]
+        net = self.net
+        x = net._swish(net._bn0(net._conv_stem(x)))
+        feats: list[torch.Tensor] = []
+        blocks = net._blocks
+        rate = net._global_params.drop_connect_rate
+        for idx, block in enumerate(blocks):
+            x = block(x, drop_connect_rate=rate * idx / len(blocks) if rate else rate)
+            # A stage ends where the next block halves the resolution (or at the last block).
+            nxt = blocks[idx + 1] if idx + 1 < len(blocks) else None
+            if nxt is None or _block_stride(nxt) == 2:
+                feats.append(x)
+        # Stages end at strides 2, 4, 8, 16, 16(112 ch) and 32: keep the last map of each stride.
+        by_stride: dict[int, torch.Tensor] = {}
+        side = x.shape[-1] * 32
+        for f in feats:
+            by_stride[round(side / f.shape[-1])] = f
+        return [by_stride[s] for s in self.STRIDES]
+
+
+def _block_stride(block: nn.Module) -> int:
+    args: Any = getattr(block, "_block_args")  # noqa: B009  (a private attribute of the library's block)
+    s = args.stride
+    return int(s[0] if isinstance(s, list | tuple) else s)
