@@ -40,8 +40,8 @@ import httpx
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from client.frames import dataset_frames, synthetic_frame  # noqa: E402
-from client.http_transport import GRASP_PATH, DetectOptions, build_request, encode_body  # noqa: E402
+from grasp_client.frames import dataset_frames, synthetic_frame  # noqa: E402
+from grasp_client.http_transport import GRASP_PATH, DetectOptions, build_request, encode_body  # noqa: E402
 
 TOOLS = ("hey", "wrk")
 DEFAULT_MODEL = REPO / "service" / "models" / "default.onnx"
@@ -78,7 +78,7 @@ def _ms(value: str, unit: str) -> float:
 
 
 def run_loadtest(url: str, args: argparse.Namespace, out: Path, warmup: float) -> dict[str, Any]:
-    cmd = [sys.executable, "-m", "client.loadtest", "--target", url, "--concurrency", str(args.concurrency)]
+    cmd = [sys.executable, "-m", "grasp_client.loadtest", "--target", url, "--concurrency", str(args.concurrency)]
     cmd += ["--duration", str(args.duration), "--warmup", str(warmup), "--max-payloads", "1"]
     cmd += ["--timeout", str(args.timeout), "--json", str(out), "--quiet"]
     if args.data is not None:

@@ -4,7 +4,7 @@
     python bench/soak.py overload --duration 30         # open loop at ~2x capacity, then recovery
 
 Both first measure the server's capacity with a short closed-loop burst
-(``grasp-loadtest``'s own :func:`client.loadtest.run_load`), so the 2x and 70%
+(``grasp-loadtest``'s own :func:`grasp_client.loadtest.run_load`), so the 2x and 70%
 figures adapt to the machine. Load comes from ``client/`` in this process; the
 server is a separate process whose resident memory, file descriptors and
 threads are sampled with psutil.
@@ -46,7 +46,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: python bench/soak.py
     sys.path.insert(0, str(REPO))
 
-from client.loadtest import LoadConfig, run_load  # noqa: E402
+from grasp_client.loadtest import LoadConfig, run_load  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
 
@@ -212,10 +212,10 @@ async def _disconnect_mid_request(http: str, body: bytes, ctype: str) -> None:
 
 
 async def chaos(server: Server, duration_s: float, interval_s: float, out: Chaos) -> None:
-    from client.frames import synthetic_frame
-    from client.grpc_transport import build_request
-    from client.http_transport import DetectOptions, encode_body
-    from client.http_transport import build_request as http_request
+    from grasp_client.frames import synthetic_frame
+    from grasp_client.grpc_transport import build_request
+    from grasp_client.http_transport import DetectOptions, encode_body
+    from grasp_client.http_transport import build_request as http_request
 
     frame = synthetic_frame(seed=7)
     req = build_request(frame, DetectOptions(), "raw")

@@ -11,7 +11,7 @@ import grpc
 import numpy as np
 import pytest
 
-from client import (
+from grasp_client import (
     AsyncGraspClient,
     Camera,
     DeadlineExceeded,
@@ -22,7 +22,7 @@ from client import (
     Unavailable,
     synthetic_frame,
 )
-from client.retry import NO_RETRY
+from grasp_client.retry import NO_RETRY
 from tests.test_client_servers import (
     FakeBehaviour,
     FakeGrpcBehaviour,
@@ -240,7 +240,7 @@ def test_stream_survives_a_dropped_stream_without_losing_frames(use_async: bool)
 
 
 def test_robot_loop_example_streams_and_acts(server: ServerHandle, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: F811
-    from client.examples import robot_loop
+    from grasp_client.examples import robot_loop
 
     args = robot_loop.get_args_parser().parse_args(
         ["--target", server.grpc, "--frames", "4", "--fps", "50", "--min-score", "0"]

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from client.loadstats import Recorder, latency_summary, summarize
-from client.loadtest import get_args_parser, main, with_sequence
+from grasp_client.loadstats import Recorder, latency_summary, summarize
+from grasp_client.loadtest import get_args_parser, main, with_sequence
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
 from tests.test_client_servers import (
     FakeBehaviour,

@@ -1,7 +1,7 @@
 """A robot's control loop: stream camera frames to the grasp server, act on each frame's best grasp.
 
     grasp-serve &                                   # or any running server
-    python -m client.examples.robot_loop --target grpc://127.0.0.1:50051 --data ../shared/data/cornell/01
+    python -m grasp_client.examples.robot_loop --target grpc://127.0.0.1:50051 --data ../shared/data/cornell/01
 
 The "camera" replays RGB-D frames from a Cornell/Jacquard folder (or makes
 synthetic ones) at ``--fps``; the "gripper" only prints the command it would
@@ -21,7 +21,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from client import Camera, DeadlineExceeded, Frame, GraspClient, GraspError, dataset_frames, synthetic_frame
+from grasp_client import Camera, DeadlineExceeded, Frame, GraspClient, GraspError, dataset_frames, synthetic_frame
 
 # Intrinsics of a Kinect-class 640x480 depth camera (Cornell was recorded with one); replace with your camera's.
 KINECT = Camera(fx=570.3, fy=570.3, cx=319.5, cy=239.5)

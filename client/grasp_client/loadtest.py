@@ -24,7 +24,7 @@ the run, so the client's encoding cost is not in the measurement. A warm-up
 still in flight at its end are waited for (each has a ``--timeout``) so that
 every request sent is counted: ``sent == answered + errors``.
 
-The result keys (``--json OUT``) are documented in :mod:`client.loadstats`.
+The result keys (``--json OUT``) are documented in :mod:`grasp_client.loadstats`.
 """
 
 from __future__ import annotations
@@ -48,13 +48,13 @@ import grpc
 import grpc.aio
 import httpx
 
-from client.frames import Frame, dataset_frames, synthetic_frame
-from client.grpc_transport import CHANNEL_OPTIONS, grpc_address
-from client.grpc_transport import build_request as grpc_request
-from client.http_transport import BODIES, GRASP_PATH, DetectOptions, encode_body
-from client.http_transport import build_request as http_request
-from client.loadstats import OK_STATUSES, Recorder, format_sweep_table, format_table, latency_summary, summarize
-from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
+from grasp_client.frames import Frame, dataset_frames, synthetic_frame
+from grasp_client.grpc_gen.grasp.v1 import grasp_pb2 as pb
+from grasp_client.grpc_transport import CHANNEL_OPTIONS, grpc_address
+from grasp_client.grpc_transport import build_request as grpc_request
+from grasp_client.http_transport import BODIES, GRASP_PATH, DetectOptions, encode_body
+from grasp_client.http_transport import build_request as http_request
+from grasp_client.loadstats import OK_STATUSES, Recorder, format_sweep_table, format_table, latency_summary, summarize
 
 TARGET_SCHEMES = ("http://", "grpc://")
 ENCODINGS = ("raw", "encoded")

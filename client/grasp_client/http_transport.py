@@ -13,8 +13,8 @@ from typing import Any
 
 import httpx
 
-from client.frames import Frame
-from client.types import HTTP_TO_CODE, SERVICE_CODE_TO_CODE, DeadlineExceeded, Detection, GraspError, Unavailable
+from grasp_client.frames import Frame
+from grasp_client.types import HTTP_TO_CODE, SERVICE_CODE_TO_CODE, DeadlineExceeded, Detection, GraspError, Unavailable
 
 GRASP_PATH = "/v1/grasp"
 BODIES = ("multipart", "json")

@@ -20,12 +20,12 @@ import grpc
 import grpc.aio
 import numpy as np
 
-from client.frames import Frame
-from client.http_transport import DetectOptions
-from client.retry import RetryPolicy
-from client.types import Category, DeadlineExceeded, Detection, Grasp, GraspError, Pose, Unavailable
-from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
-from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
+from grasp_client.frames import Frame
+from grasp_client.grpc_gen.grasp.v1 import grasp_pb2 as pb
+from grasp_client.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
+from grasp_client.http_transport import DetectOptions
+from grasp_client.retry import RetryPolicy
+from grasp_client.types import Category, DeadlineExceeded, Detection, Grasp, GraspError, Pose, Unavailable
 
 ENCODINGS = ("raw", "encoded")
 _MAX_MESSAGE = 64 * 1024 * 1024

@@ -1,15 +1,15 @@
 """Python client of the grasp service (HTTP and gRPC, sync and asyncio) and the ``grasp-loadtest`` script.
 
-from client import GraspClient
+from grasp_client import GraspClient
 with GraspClient("grpc://127.0.0.1:50051") as c:
     print(c.detect("pcd0100r.png", "pcd0100d.tiff").best)
 """
 
-from client.frames import Frame, dataset_frames, synthetic_frame
-from client.grasp_client import AsyncGraspClient, GraspClient
-from client.http_transport import Camera
-from client.retry import RetryPolicy
-from client.types import Category, DeadlineExceeded, Detection, Grasp, GraspError, Pose, Unavailable
+from grasp_client.client import AsyncGraspClient, GraspClient
+from grasp_client.frames import Frame, dataset_frames, synthetic_frame
+from grasp_client.http_transport import Camera
+from grasp_client.retry import RetryPolicy
+from grasp_client.types import Category, DeadlineExceeded, Detection, Grasp, GraspError, Pose, Unavailable
 
 __all__ = [
     "AsyncGraspClient",

@@ -20,11 +20,11 @@ import time
 from collections.abc import AsyncIterable, AsyncIterator, Awaitable, Callable, Iterable, Iterator
 from typing import Any, TypeVar
 
-from client.frames import Frame, ImageLike, as_frame
-from client.grpc_transport import AsyncGrpcTransport, GrpcTransport
-from client.http_transport import AsyncHttpTransport, Camera, DetectOptions, HttpTransport
-from client.retry import Deadline, RetryPolicy
-from client.types import DeadlineExceeded, Detection, Unavailable
+from grasp_client.frames import Frame, ImageLike, as_frame
+from grasp_client.grpc_transport import AsyncGrpcTransport, GrpcTransport
+from grasp_client.http_transport import AsyncHttpTransport, Camera, DetectOptions, HttpTransport
+from grasp_client.retry import Deadline, RetryPolicy
+from grasp_client.types import DeadlineExceeded, Detection, Unavailable
 
 SCHEMES = ("http://", "https://", "grpc://")
 DEFAULT_TIMEOUT_S = 5.0

@@ -1,1 +1,0 @@
-"""Runnable examples of the grasp client (``python -m client.examples.robot_loop --help``)."""

@@ -1,0 +1,1 @@
+"""Runnable examples of the grasp client (``python -m grasp_client.examples.robot_loop --help``)."""
