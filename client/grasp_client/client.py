@@ -56,7 +56,8 @@ def _deadline_error(last: Unavailable | None, attempts: int, timeout_s: float | 
 class GraspClient:
     """Blocking client. ``target`` is ``http://HOST:PORT`` or ``grpc://HOST:PORT``.
 
-    ``encoding`` (gRPC): ``raw`` (default) or ``encoded``; ``rgb_format``:
+    ``encoding`` (gRPC): ``raw`` (default; without OpenCV, images given as files go as their bytes) or
+    ``encoded``; ``rgb_format``:
     ``png`` or ``jpeg`` for arrays that must be encoded; ``http_body``:
     ``multipart`` (default) or ``json``.
     """

@@ -12,9 +12,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import numpy.typing as npt
+
+from grasp_client.codec import decode as _decode
+from grasp_client.codec import depth_to_bytes, encode_jpeg, encode_png
 
 ImageLike = npt.NDArray[Any] | str | Path | bytes
 
@@ -42,44 +44,6 @@ def _read(x: str | Path) -> bytes:
     if not p.is_file():
         raise FileNotFoundError(f"image file not found: {p}")
     return p.read_bytes()
-
-
-def _decode(data: bytes, what: str) -> npt.NDArray[Any]:
-    if data[:6] == b"\x93NUMPY":
-        import io
-
-        return np.asarray(np.load(io.BytesIO(data), allow_pickle=False))
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError(f"{what}: bytes are not a decodable image")
-    return np.asarray(img)
-
-
-def encode_png(arr: npt.NDArray[Any], rgb: bool) -> bytes:
-    """PNG bytes of an RGB uint8 image (``rgb=True``) or a uint16 depth map in millimetres."""
-    img = arr[..., ::-1] if rgb and arr.ndim == 3 else arr
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise ValueError("could not encode PNG")
-    return buf.tobytes()
-
-
-def encode_jpeg(rgb: npt.NDArray[np.uint8], quality: int = 90) -> bytes:
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise ValueError("could not encode JPEG")
-    return buf.tobytes()
-
-
-def depth_to_bytes(depth: npt.NDArray[Any]) -> bytes:
-    """Encoded depth that keeps its units: uint16 -> 16-bit PNG (mm), float -> float32 TIFF (m)."""
-    if depth.dtype == np.uint16:
-        return encode_png(depth, rgb=False)
-    d = np.ascontiguousarray(depth, dtype=np.float32)
-    ok, buf = cv2.imencode(".tiff", d)
-    if not ok:
-        raise ValueError("could not encode TIFF")
-    return buf.tobytes()
 
 
 @dataclass
@@ -186,11 +150,15 @@ def synthetic_frame(seed: int, width: int = 640, height: int = 480) -> Frame:
     depth = np.full((height, width), 1000, np.uint16) + rng.integers(0, 4, size=(height, width), dtype=np.uint16)
     cx, cy = int(rng.integers(width // 3, 2 * width // 3)), int(rng.integers(height // 3, 2 * height // 3))
     w, h = int(rng.integers(40, 120)), int(rng.integers(30, 90))
-    angle = float(rng.uniform(0, 180))
-    box = cv2.boxPoints(((cx, cy), (w, h), angle)).astype(np.int32)
-    colour = tuple(int(c) for c in rng.integers(0, 255, size=3))
-    cv2.fillConvexPoly(rgb, box, colour)
-    cv2.fillConvexPoly(depth, box, int(rng.integers(900, 960)))
+    angle = np.deg2rad(float(rng.uniform(0, 180)))
+    # The box as a mask: pixel centres rotated into the box's own axes (numpy only, no OpenCV needed).
+    yy, xx = np.mgrid[0:height, 0:width]
+    dx, dy = xx - cx, yy - cy
+    along = dx * np.cos(angle) + dy * np.sin(angle)
+    across = -dx * np.sin(angle) + dy * np.cos(angle)
+    box = (np.abs(along) <= w / 2) & (np.abs(across) <= h / 2)
+    rgb[box] = rng.integers(0, 255, size=3).astype(np.uint8)
+    depth[box] = int(rng.integers(900, 960))
     return Frame(rgb, depth, frame_id=f"synthetic-{seed}")
 
 

@@ -20,6 +20,7 @@ import grpc
 import grpc.aio
 import numpy as np
 
+from grasp_client import codec
 from grasp_client.frames import Frame
 from grasp_client.grpc_gen.grasp.v1 import grasp_pb2 as pb
 from grasp_client.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
@@ -71,10 +72,17 @@ def build_request(
     """A ``DetectRequest`` for one frame (the load test builds these once per payload)."""
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
-    if encoding == "raw":
-        rgb, depth = raw_image(frame.rgb_array()), raw_image(frame.depth_array())
+    # Raw needs pixels; a file or bytes can only be decoded with OpenCV (the client's "images" extra), so
+    # without it such an image travels as its own bytes and the server decodes it.
+    decodable = codec.can_decode()
+    if encoding == "raw" and (decodable or isinstance(frame.rgb, np.ndarray)):
+        rgb = raw_image(frame.rgb_array())
     else:
-        rgb, depth = pb.Image(encoded=frame.rgb_bytes(rgb_format)), pb.Image(encoded=frame.depth_bytes())
+        rgb = pb.Image(encoded=frame.rgb_bytes(rgb_format))
+    if encoding == "raw" and (decodable or isinstance(frame.depth, np.ndarray)):
+        depth = raw_image(frame.depth_array())
+    else:
+        depth = pb.Image(encoded=frame.depth_bytes())
     req = pb.DetectRequest(rgb=rgb, depth=depth, top_k=opts.top_k, sequence=sequence, freshest_only=freshest_only)
     if opts.depth_scale is not None:
         req.depth_scale = opts.depth_scale
