@@ -35,8 +35,21 @@ ci-deps:
 scale-demo: $(STAMP) ci-deps
 	$(BIN)/python deploy/scale_demo.py $(SCALE_DEMO_ARGS)
 
-serve: $(STAMP)
-	$(BIN)/grasp-serve $(SERVE_ARGS)
+# The service alone, as it is deployed: `pip install .` (no extras, so no torch) in its own virtualenv,
+# reinstalled when the package's files change; the check below fails the target if torch got in.
+SERVE_VENV := .venv-serve
+SERVE_STAMP := $(SERVE_VENV)/.installed
+SERVE_SRC := pyproject.toml $(shell find service client/grasp_client -type f -not -path '*/__pycache__/*' 2>/dev/null)
+
+$(SERVE_STAMP): $(SERVE_SRC)
+	test -x $(SERVE_VENV)/bin/python || $(PY) -m venv $(SERVE_VENV)
+	$(SERVE_VENV)/bin/python -m pip install -q --upgrade pip
+	$(SERVE_VENV)/bin/python -m pip install -q .
+	$(SERVE_VENV)/bin/python -c "import importlib.util as u, sys; sys.exit('torch is in $(SERVE_VENV)' if u.find_spec('torch') else 0)"
+	touch $(SERVE_STAMP)
+
+serve: $(SERVE_STAMP)
+	$(SERVE_VENV)/bin/grasp-serve $(SERVE_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python bench/preprocess_bench.py
@@ -60,4 +73,4 @@ overload: $(STAMP)
 	$(BIN)/python bench/soak.py overload --duration $(or $(OVERLOAD_DURATION),30) $(OVERLOAD_ARGS)
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(SERVE_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
