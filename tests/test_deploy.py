@@ -45,6 +45,9 @@ def _load_demo() -> ModuleType:
 
 
 demo = _load_demo()
+# The script puts deploy/ on sys.path for its package, scaledemo/ (one module per job).
+demo_nginx = importlib.import_module("scaledemo.nginx")
+demo_replica = importlib.import_module("scaledemo.replica")
 
 
 def _tool(name: str) -> str:
@@ -276,10 +279,10 @@ def test_compose_topology() -> None:
     mounts = {v.split(":")[1]: v.split(":")[0] for v in nginx["volumes"]}
     assert (REPO / mounts["/etc/nginx/templates/default.conf.template"]).resolve() == TEMPLATE
     nenv = nginx["environment"]
-    assert set(nenv) == set(demo.PLACEHOLDERS)
+    assert set(nenv) == set(demo_nginx.PLACEHOLDERS)
     # The same passive-check parameters as the scale demo's upstreams.
-    assert nenv["GRASP_HTTP_SERVERS"] == demo.upstream_servers(["grasp:8000"])
-    assert nenv["GRASP_GRPC_SERVERS"] == demo.upstream_servers(["grasp:50051"])
+    assert nenv["GRASP_HTTP_SERVERS"] == demo_nginx.upstream_servers(["grasp:8000"])
+    assert nenv["GRASP_GRPC_SERVERS"] == demo_nginx.upstream_servers(["grasp:50051"])
     assert {p.rsplit(":", 1)[1] for p in nginx["ports"]} == {nenv["NGINX_HTTP_LISTEN"], nenv["NGINX_GRPC_LISTEN"]}
     assert all(p.startswith("${GRASP_BIND:-127.0.0.1}:") for p in nginx["ports"])
     assert "/nginx-healthz" in " ".join(nginx["healthcheck"]["test"])
@@ -309,9 +312,9 @@ def _nginx_t(tmp_path: Path, values: dict[str, str]) -> subprocess.CompletedProc
     for sub in ("logs", "tmp"):
         (prefix / sub).mkdir(parents=True, exist_ok=True)
     include = prefix / "grasp.conf"
-    include.write_text(demo.render_template(values))
+    include.write_text(demo_nginx.render_template(values))
     conf = prefix / "nginx.conf"
-    conf.write_text(demo.main_conf(prefix, include))
+    conf.write_text(demo_nginx.main_conf(prefix, include))
     nginx = _tool("nginx")
     # -t parses and checks; it binds no port.
     return subprocess.run(
@@ -327,11 +330,11 @@ def test_nginx_template_is_valid_for_the_scale_demo_and_for_compose(tmp_path: Pa
     local = {
         "NGINX_HTTP_LISTEN": "127.0.0.1:18000",
         "NGINX_GRPC_LISTEN": "127.0.0.1:15051",
-        "GRASP_HTTP_SERVERS": demo.upstream_servers(["127.0.0.1:18001", "127.0.0.1:18002"]),
-        "GRASP_GRPC_SERVERS": demo.upstream_servers(["127.0.0.1:15052", "127.0.0.1:15053"]),
+        "GRASP_HTTP_SERVERS": demo_nginx.upstream_servers(["127.0.0.1:18001", "127.0.0.1:18002"]),
+        "GRASP_GRPC_SERVERS": demo_nginx.upstream_servers(["127.0.0.1:15052", "127.0.0.1:15053"]),
         "NGINX_ACCESS_LOG": str(tmp_path / "access.log"),
     }
-    rendered = demo.render_template(local)
+    rendered = demo_nginx.render_template(local)
     directives = "\n".join(line for line in rendered.splitlines() if not line.lstrip().startswith("#"))
     assert directives.count("max_fails=1 fail_timeout=10s;") == 4
     # nginx's own variables survive the rendering.
@@ -350,7 +353,7 @@ def test_nginx_template_is_valid_for_the_scale_demo_and_for_compose(tmp_path: Pa
     assert out.returncode == 0, out.stderr
 
     with pytest.raises(ValueError):
-        demo.render_template({k: v for k, v in local.items() if k != "NGINX_ACCESS_LOG"})
+        demo_nginx.render_template({k: v for k, v in local.items() if k != "NGINX_ACCESS_LOG"})
 
 
 def test_metrics_parsing_counts_answered_detections_by_kind() -> None:
@@ -362,7 +365,7 @@ def test_metrics_parsing_counts_answered_detections_by_kind() -> None:
         'grasp_request_duration_seconds_count{protocol="grpc",method="StreamDetect.frame",status="OK"} 3.0\n'
     )
     text = "# TYPE grasp_request_duration_seconds histogram\n" + text
-    assert demo.answered_from_metrics(text) == {"http": 7, "grpc": 5, "stream": 3}
+    assert demo_replica.answered_from_metrics(text) == {"http": 7, "grpc": 5, "stream": 3}
 
 
 # ---- the scale demo, short ----------------------------------------------------------------------------

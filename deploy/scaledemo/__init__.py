@@ -1,0 +1,1 @@
+"""The pieces of ``deploy/scale_demo.py`` (``make scale-demo``), one module per job."""
