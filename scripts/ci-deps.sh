@@ -8,6 +8,9 @@
 #   chromium        headless browser of tests/test_demo_browser.py (the demo page), driven through
 #   chromedriver    chromium-driver by Selenium; fonts-liberation so its screenshots have legible text
 #
+# kubectl (tests/test_k8s.py: kubectl kustomize deploy/k8s) is not in Debian's archive; the project's
+# machines have it. Without it that test fails under CI and skips elsewhere; this script only says so.
+#
 # Without root or apt-get it says what is missing and exits 0: the tests that need a missing tool
 # then skip, naming it.
 set -euo pipefail
@@ -22,6 +25,8 @@ for tool in nginx envsubst docker-compose chromium chromedriver; do
     fi
 done
 [ -d /usr/share/fonts/truetype/liberation ] || missing+=(fonts-liberation)
+
+command -v kubectl >/dev/null 2>&1 || echo "ci-deps: kubectl is missing (not in Debian); tests/test_k8s.py needs it" >&2
 
 if [ ${#missing[@]} -eq 0 ]; then
     exit 0

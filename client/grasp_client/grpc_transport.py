@@ -40,6 +40,9 @@ CHANNEL_OPTIONS: list[tuple[str, Any]] = [
     ("grpc.initial_reconnect_backoff_ms", 50),
     ("grpc.min_reconnect_backoff_ms", 50),
     ("grpc.max_reconnect_backoff_ms", 1000),
+    # Behind a headless Service (deploy/k8s) DNS names every pod: spread calls over all of them rather
+    # than pin the channel to the first (gRPC's default); with one address it is the same as before.
+    ("grpc.lb_policy_name", "round_robin"),
 ]
 
 _DTYPES = {
