@@ -96,7 +96,8 @@ def test_kill_during_checkpoint_write_never_corrupts_last_pt(tmp_path: Path) -> 
 def test_every_torch_load_is_weights_only() -> None:
     calls = []
     for py in REPO.glob("*/**/*.py"):
-        if {".venv", "build"} & set(py.parts):
+        # Virtualenvs (.venv, make serve's .venv-serve) hold other projects' code.
+        if "build" in py.parts or any(part.startswith(".venv") for part in py.parts):
             continue
         tree = ast.parse(py.read_text(encoding="utf-8"), filename=str(py))
         for node in ast.walk(tree):
