@@ -36,6 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = Path("..") / "shared" / "data"  # relative to the repository: cards never hold this machine's paths
 PRECISIONS = ("fp32", "int8")
 STAGES = ("pretrain", "cv", "final", "export")
+CV_RUNS = ("cornell-object", "jacquard-object", "cornell-image")
 INT8_MAX_LOSS = 0.01
 
 
@@ -109,18 +110,27 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
             "--mode", "finetune", "--models", "dense", "--epochs", str(a.finetune_epochs),
             "--eval-no-depth", *[x for x in common if x not in ("--head", "dense")], *finetune,
         ]  # fmt: skip
-        for name, argv in (
-            ("cornell", ["--data", cornell, "--extra", jacquard, "--split", *a.split, "--folds", str(a.cornell_folds)]),
-            (
-                "jacquard",
-                ["--data", jacquard, "--extra", cornell, "--split", "object", "--folds", str(a.jacquard_folds)],
-            ),
-        ):
+        cornell_cv = ["--data", cornell, "--extra", jacquard, "--folds", str(a.cornell_folds)]
+        runs = {
+            "cornell-object": [*cornell_cv, "--split", "object"],
+            "jacquard-object": [
+                "--data",
+                jacquard,
+                "--extra",
+                cornell,
+                "--split",
+                "object",
+                "--folds",
+                str(a.jacquard_folds),
+            ],
+            "cornell-image": [*cornell_cv, "--split", "image"],
+        }  # object-wise first: unseen objects are what the model is judged by
+        for name in a.cv_runs:
             out = work / f"cv-{name}"
-            _progress(f"stage 2: cross-validation on {name} -> {out}")
-            cv_reports[name] = cv_main(cv_parser().parse_args([*argv, *cv_common, "--out", str(out)]))
+            _progress(f"stage 2: cross-validation {name} -> {out}")
+            cv_reports[name] = cv_main(cv_parser().parse_args([*runs[name], *cv_common, "--out", str(out)]))
     else:
-        for name in ("cornell", "jacquard"):
+        for name in CV_RUNS:
             f = work / f"cv-{name}" / "cv.json"
             if f.is_file():
                 cv_reports[name] = json.loads(f.read_text())
@@ -199,16 +209,16 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", default=None, help="card version (default: today's date)")
     p.add_argument("--work", default="runs/default-model", help="checkpoints, cross-validation, exports")
     p.add_argument("--cv", action="store_true", help="run the cross-validation (stage 2; hours on 2 cores)")
-    p.add_argument("--split", nargs="+", default=["object", "image"], choices=("object", "image"))
+    p.add_argument("--cv-runs", nargs="+", default=list(CV_RUNS), choices=CV_RUNS, help="which cross-validations")
     p.add_argument("--cornell-folds", type=int, default=5)
     p.add_argument("--jacquard-folds", type=int, default=7, help="Jacquard's 7 sample objects: one fold each")
     p.add_argument("--until", default="export", choices=STAGES, help="stop after this stage")
     p.add_argument("--precision", default="fp32", choices=PRECISIONS, help="the bundled model's precision")
     p.add_argument("--layout", default="rgd", choices=("rgd", "rgbd"))
-    p.add_argument("--normalization", default="imagenet", choices=("imagenet", "tflite"))
+    p.add_argument("--normalization", default="tflite", choices=("imagenet", "tflite"))
     p.add_argument("--pretrain-epochs", type=int, default=6)
     p.add_argument("--finetune-epochs", type=int, default=3)
-    p.add_argument("--views", type=int, default=6, help="augmented views per image per fine-tuning epoch")
+    p.add_argument("--views", type=int, default=4, help="augmented views per image per fine-tuning epoch")
     p.add_argument("--depth-dropout", type=float, default=0.5)
     p.add_argument("--freeze-blocks", type=int, default=3)
     p.add_argument("--batch-size", type=int, default=16)

@@ -45,12 +45,19 @@ def torch_outputs(model: nn.Module, x: npt.NDArray[np.float32], batch_size: int 
 
 
 def top_grasps(grasp_out: npt.NDArray[np.float32], head: str, input_size: int) -> npt.NDArray[np.float64]:
-    """``(N, ...)`` raw grasp outputs -> ``(N, 5)`` top-ranked grasp per sample, network pixels."""
-    return np.stack([decode_grasps(head, g, input_size, top_k=1)[0][0] for g in grasp_out])
+    """``(N, ...)`` raw grasp outputs -> ``(N, 5)`` top-ranked grasp per sample, network pixels (NaN where a
+    dense map holds no peak)."""
+
+    def top(g: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
+        params = decode_grasps(head, g, input_size, top_k=1)[0]
+        return params[0] if len(params) else np.full(5, np.nan)
+
+    return np.stack([top(g) for g in grasp_out])
 
 
 def _top_cell(grasp_out: npt.NDArray[np.float32]) -> int:
-    """Index of the highest-scoring cell of one multigrasp output (0 for the single-grasp direct head)."""
+    """Index of the highest-scoring cell of one multigrasp output or pixel of a dense quality map (0 for the
+    single-grasp direct head)."""
     g = np.asarray(grasp_out)
     return int(np.argmax(g[0])) if g.ndim == 3 else 0
 

@@ -48,7 +48,8 @@ def test_augmented_views_keep_the_serving_scale(crops_root: Path) -> None:
     spec = PreprocessSpec()
     x, g = augment(s, np.random.default_rng(0), spec, AugmentConfig(max_translation=0.0, max_rotation=0.0))
     np.testing.assert_allclose(g, s.grasps, atol=1e-9)  # identity transform: nothing moves, nothing is rescaled
-    x, g = augment(s, np.random.default_rng(1), spec)
+    np.testing.assert_array_equal(x[..., :2], s.rgb[..., :2])
+    _, g = augment(s, np.random.default_rng(1), spec)
     sides = np.linalg.norm(g[:, 1] - g[:, 0], axis=-1)
     src = np.linalg.norm(s.grasps[:, 1] - s.grasps[:, 0], axis=-1)
     # Rotation and shift only: opening widths are kept (for the grasps that stayed in the view).

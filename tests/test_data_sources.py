@@ -34,7 +34,7 @@ def test_synthetic_spec_is_cached_and_deterministic(tmp_path: Path) -> None:
 
 
 def test_bad_specs(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="cornell:PATH, jacquard:PATH, synthetic:N"):
+    with pytest.raises(ValueError, match="cornell:PATH, jacquard:PATH, crops:PATH, synthetic:N"):
         parse_source("imagenet:/data")
     with pytest.raises(ValueError, match="synthetic:N or synthetic:N:SEED"):
         parse_source("synthetic:many")

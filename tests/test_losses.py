@@ -91,26 +91,35 @@ def test_classification_term_and_unknown_labels() -> None:
     assert parts["class"] == 0.0
 
 
-def test_dense_targets_mark_the_centre_third_with_the_grasp_values() -> None:
+def test_dense_targets_peak_on_the_grasp_centre_with_its_values() -> None:
     # One grasp at the centre of a 224 px input, angle 0, opening 60 px, jaw 20 px; maps at stride 4 (56 x 56).
     corners = params_to_corners(np.array([[111.5, 111.5, 0.0, 20.0, 60.0]]))
     t = dense_targets([corners, np.zeros((0, 4, 2))], 224, 56)
     assert t.shape == (2, 6, 56, 56) and t[1].sum() == 0
-    q = t[0, 0]
-    rows, cols = np.nonzero(q)
-    # The centre third: 20 px of opening along x (5 map px), the full 20 px jaw along y (5 map px).
-    assert 4 <= cols.max() - cols.min() + 1 <= 6 and 4 <= rows.max() - rows.min() + 1 <= 6
-    assert q[27:29, 27:29].all()
-    np.testing.assert_allclose(t[0, 1][q > 0], 1.0)  # cos 2t
-    np.testing.assert_allclose(t[0, 2][q > 0], 0.0, atol=1e-7)  # sin 2t
-    np.testing.assert_allclose(t[0, 3][q > 0], np.log(60 / 224), rtol=1e-6)
-    np.testing.assert_allclose(t[0, 4][q > 0], np.log(20 / 224), rtol=1e-6)
+    q, mask = t[0, 0], t[0, 5] > 0
+    assert np.unravel_index(q.argmax(), q.shape) in {(27, 27), (27, 28), (28, 27), (28, 28)}
+    assert q.max() > 0.9 and q[0, 0] < 1e-6
+    # Wider along the opening (x) than along the jaws (y): sigma w / 6 = 10 px against h / 4 = 5 px.
+    rows, cols = np.nonzero(mask)
+    assert cols.max() - cols.min() > rows.max() - rows.min()
+    np.testing.assert_allclose(t[0, 1][mask], 1.0)  # cos 2t
+    np.testing.assert_allclose(t[0, 2][mask], 0.0, atol=1e-7)  # sin 2t
+    np.testing.assert_allclose(t[0, 3][mask], np.log(60 / 224), rtol=1e-6)
+    np.testing.assert_allclose(t[0, 4][mask], np.log(20 / 224), rtol=1e-6)
+
+
+def test_overlapping_grasps_each_keep_their_own_values() -> None:
+    a = params_to_corners(np.array([[100.0, 100.0, 0.0, 20.0, 40.0], [140.0, 100.0, np.pi / 2, 20.0, 40.0]]))
+    t = dense_targets([a], 224, 56)
+    left, right = t[0, :, 24, 24], t[0, :, 24, 34]  # the map pixels at x = 97.5 and x = 137.5
+    np.testing.assert_allclose([left[1], right[1]], [1.0, -1.0], atol=1e-6)  # cos 2t of 0 and of pi / 2
+    assert set(np.unique(t[0, 1][t[0, 5] > 0]).round(6)) <= {1.0, -1.0}  # never an average of the two
 
 
 def test_dense_targets_keep_a_thin_grasp() -> None:
     corners = params_to_corners(np.array([[50.0, 80.0, 0.7, 1.0, 3.0]]))
     t = dense_targets([corners], 224, 56)
-    assert t[0, 0].sum() >= 1 and t[0, 0, round(80.5 / 4 - 0.5), round(50.5 / 4 - 0.5)] == 1
+    assert t[0, 5, round(80.5 / 4 - 0.5), round(50.5 / 4 - 0.5)] == 1
 
 
 def test_dense_loss_masks_angle_and_size_to_grasp_pixels() -> None:
@@ -126,6 +135,8 @@ def test_dense_loss_masks_angle_and_size_to_grasp_pixels() -> None:
     assert torch.all(raw.grad[0, 1:, off] == 0) and torch.all(raw.grad[0, 0] != 0)
     # The perfect prediction has no angle or size error.
     perfect = targets[:, :5].clone()
-    perfect[:, 0] = torch.where(targets[:, 0] > 0, 20.0, -20.0)
+    perfect[:, 0] = torch.logit(targets[:, 0].clamp(1e-6, 1 - 1e-6).double()).float()
     _, best = dense_loss(perfect, targets)
-    assert float(best["angle"]) < 1e-12 and float(best["size"]) < 1e-12 and float(best["quality"]) < 1e-6
+    _, worse = dense_loss(perfect + 0.5, targets)
+    assert float(best["angle"]) < 1e-12 and float(best["size"]) < 1e-12
+    assert float(best["quality"]) < float(worse["quality"])

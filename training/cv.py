@@ -127,7 +127,7 @@ class CVConfig:
     out: str = "runs/cv"
     cache_dir: str = ""  # where cached features are kept between runs ("" = not kept)
     progress: bool = True
-    normalization: str = "imagenet"
+    normalization: str = "tflite"
     # finetune mode: start every fold from these weights (pretrained on data no fold tests), speed knobs
     init: str = ""
     backbone_lr_scale: float = 1.0
@@ -521,7 +521,7 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--out", default="runs/cv")
     p.add_argument("--cache-dir", default="", help="keep cached features here and reuse them in later runs")
-    p.add_argument("--normalization", default="imagenet", choices=NORMALIZATIONS)
+    p.add_argument("--normalization", default="tflite", choices=NORMALIZATIONS)
     p.add_argument("--init", default="", help="finetune: start every fold from this checkpoint (pretrained elsewhere)")
     p.add_argument("--backbone-lr-scale", type=float, default=1.0, help="finetune: encoder lr / --lr")
     p.add_argument("--precision", default="fp32", choices=PRECISIONS)

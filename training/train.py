@@ -36,7 +36,7 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--grid", type=int, default=7, help="MultiGrasp grid side")
     p.add_argument("--input-size", type=int, default=224)
     p.add_argument("--layout", default="rgd", choices=("rgd", "rgbd"))
-    p.add_argument("--normalization", default="imagenet", choices=NORMALIZATIONS, help="input normalisation")
+    p.add_argument("--normalization", default="tflite", choices=NORMALIZATIONS, help="input normalisation")
     p.add_argument("--no-pretrained", action="store_true", help="random init for efficientnet_lite0")
     p.add_argument("--dropout", type=float, default=0.5)
     p.add_argument("--alexnet-width", type=float, default=1.0, help="channel multiplier of the AlexNet convolutions")

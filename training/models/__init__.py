@@ -54,7 +54,7 @@ class ModelConfig:
     lrn: bool = True
     head_channels: int = 64
     head_fc: int = 512
-    normalization: str = "imagenet"  # input normalisation (service.preprocess.NORMALIZATIONS)
+    normalization: str = "tflite"  # input normalisation (service.preprocess.NORMALIZATIONS); ablation in README
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
