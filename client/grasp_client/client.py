@@ -20,11 +20,11 @@ import time
 from collections.abc import AsyncIterable, AsyncIterator, Awaitable, Callable, Iterable, Iterator
 from typing import Any, TypeVar
 
-from client.frames import Frame, ImageLike, as_frame
-from client.grpc_transport import AsyncGrpcTransport, GrpcTransport
-from client.http_transport import AsyncHttpTransport, Camera, DetectOptions, HttpTransport
-from client.retry import Deadline, RetryPolicy
-from client.types import DeadlineExceeded, Detection, Unavailable
+from grasp_client.frames import Frame, ImageLike, as_frame
+from grasp_client.grpc_transport import AsyncGrpcTransport, GrpcTransport
+from grasp_client.http_transport import AsyncHttpTransport, Camera, DetectOptions, HttpTransport
+from grasp_client.retry import Deadline, RetryPolicy
+from grasp_client.types import DeadlineExceeded, Detection, Unavailable
 
 SCHEMES = ("http://", "https://", "grpc://")
 DEFAULT_TIMEOUT_S = 5.0
@@ -56,7 +56,8 @@ def _deadline_error(last: Unavailable | None, attempts: int, timeout_s: float | 
 class GraspClient:
     """Blocking client. ``target`` is ``http://HOST:PORT`` or ``grpc://HOST:PORT``.
 
-    ``encoding`` (gRPC): ``raw`` (default) or ``encoded``; ``rgb_format``:
+    ``encoding`` (gRPC): ``raw`` (default; without OpenCV, images given as files go as their bytes) or
+    ``encoded``; ``rgb_format``:
     ``png`` or ``jpeg`` for arrays that must be encoded; ``http_body``:
     ``multipart`` (default) or ``json``.
     """
