@@ -32,5 +32,5 @@ def jacquard_root() -> Path:
 @pytest.fixture(scope="session")
 def crops_root() -> Path:
     if not (CROPS / "02").is_dir():
-        pytest.skip(f"real cornell-crops data not found at {CROPS}")
+        skip_or_fail(f"real cornell-crops data not found at {CROPS}")
     return CROPS

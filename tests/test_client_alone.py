@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.ci import skip_or_fail
 from tests.test_client_servers import (
     ServerHandle,
     server,  # noqa: F401  (fixture)
@@ -59,8 +60,8 @@ def client_venv(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     if r.returncode != 0:
         out = (r.stdout + r.stderr)[-3000:]
         # Only an index that cannot be reached outside CI skips; any other failure is the package's.
-        if not os.environ.get("CI") and any(s in out for s in OFFLINE_SIGNS):
-            pytest.skip(f"package index unreachable, cannot install ./client:\n{out}")
+        if any(s in out for s in OFFLINE_SIGNS):
+            skip_or_fail(f"package index unreachable, cannot install ./client:\n{out}")
         pytest.fail(f"pip install ./client failed:\n{out}")
     yield py
 

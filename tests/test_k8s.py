@@ -21,6 +21,7 @@ import pytest
 import yaml
 
 from service.settings import Settings
+from tests.ci import skip_or_fail
 
 REPO = Path(__file__).resolve().parents[1]
 K8S = REPO / "deploy" / "k8s"
@@ -33,9 +34,7 @@ MEASURED_PEAK_MIB = 463
 def _kubectl() -> str:
     exe = shutil.which("kubectl")
     if exe is None:
-        if os.environ.get("CI"):
-            pytest.fail("kubectl is not installed: tests/test_k8s.py renders deploy/k8s with kubectl kustomize")
-        pytest.skip("kubectl is not installed (needed for kubectl kustomize)")
+        skip_or_fail("kubectl is not installed: tests/test_k8s.py renders deploy/k8s with kubectl kustomize")
     return exe
 
 
