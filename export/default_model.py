@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import shlex
 import shutil
 import sys
 import time
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from export.exporter import export_checkpoint, sha256_of
+from export.onnx_export import ExportError
 from service.card import card_path_for, load_card, save_card
 
 REPO = Path(__file__).resolve().parents[1]
@@ -65,7 +67,7 @@ def _train(out: Path, argv: list[str], epochs: int) -> Path:
     if done:
         _progress(f"{out.name}: resuming after epoch {done}")
         args += ["--resume", str(last)]
-    main(get_args_parser().parse_args(args))
+    main(get_args_parser().parse_args(args), command=shlex.join(["grasp-train", *args]))
     return last
 
 
@@ -128,7 +130,8 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
         for name in a.cv_runs:
             out = work / f"cv-{name}"
             _progress(f"stage 2: cross-validation {name} -> {out}")
-            cv_reports[name] = cv_main(cv_parser().parse_args([*runs[name], *cv_common, "--out", str(out)]))
+            argv = [*runs[name], *cv_common, "--out", str(out)]
+            cv_reports[name] = cv_main(cv_parser().parse_args(argv), command=shlex.join(["grasp-cv", *argv]))
     else:
         for name in CV_RUNS:
             f = work / f"cv-{name}" / "cv.json"
@@ -157,12 +160,21 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
     candidates: dict[str, Path] = {}
     for precision in PRECISIONS:
         out = work / "export" / f"{a.name}-{precision}.onnx"
-        export_checkpoint(
-            final, out, int8=precision == "int8", calib=str(data / "cornell") if precision == "int8" else None,
-            parity_data=str(data / "cornell"), name=a.name, version=version, description=desc,
-            cross_validation=cross_validation, log=_progress,
-        )  # fmt: skip
+        try:
+            # int8 calibrates on the final model's own training images (Cornell): never on a test fold.
+            export_checkpoint(
+                final, out, int8=precision == "int8", calib=str(data / "cornell") if precision == "int8" else None,
+                parity_data=str(data / "cornell"), name=a.name, version=version, description=desc,
+                cross_validation=cross_validation, log=_progress,
+            )  # fmt: skip
+        except ExportError as exc:
+            if precision == "fp32":
+                raise
+            _progress(f"int8 export failed its check, fp32 only: {exc}")
+            continue
         candidates[precision] = out
+    if a.precision not in candidates:
+        raise SystemExit(f"--precision {a.precision}: that export failed (see above)")
     chosen = a.precision
     src = candidates[chosen]
     dest_dir = Path(a.out)

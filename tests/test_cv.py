@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from training.cv import PAPER, CVConfig, ModelKind, get_args_parser, main, markdown_table, merge_reports
+from training.data.sources import parse_source
 
 
 def test_model_kinds_parse_and_list_the_valid_ones() -> None:
@@ -45,11 +46,17 @@ def test_cached_cv_on_cornell_with_training_only_extra_data(cornell_root: Path, 
             # Every Cornell image is tested exactly once; the synthetic images only ever train.
             assert sum(f["test_images"] for f in folds) == 68
             assert all(f["train_images"] + f["test_images"] == 68 + 3 for f in folds)
-            acc = r[split]["grasp_accuracy"]
-            assert 0.0 <= acc <= 1.0
-            assert acc == pytest.approx(sum(f["correct"] for f in folds) / 68)
+            ids = [i for f in folds for i in f["test_ids"]]
+            assert sorted(ids) == sorted(r.image_id for r in parse_source(f"cornell:{cornell_root}"))
+            per_image = [c for f in folds for c in f["correct_per_image"]]
+            assert len(per_image) == 68
+            # The reported accuracy is the count of images whose top grasp passed, fold by fold and overall.
+            for f in folds:
+                assert f["correct"] == sum(f["correct_per_image"]) and len(f["correct_per_image"]) == f["test_images"]
+            assert r[split]["grasp_accuracy"] == pytest.approx(sum(per_image) / 68)
+    cls_folds = saved["results"]["efficientnet_lite0/direct+cls"]["image"]["folds"]
     cls = saved["results"]["efficientnet_lite0/direct+cls"]["image"]["class_accuracy"]
-    assert cls is not None and 0.0 <= cls <= 1.0
+    assert cls == pytest.approx(sum(f["class_correct"] for f in cls_folds) / 68)
     assert saved["results"]["efficientnet_lite0/multigrasp"]["image"]["class_accuracy"] is None
     table = (out / "cv.md").read_text()
     assert table == markdown_table(report)

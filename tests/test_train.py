@@ -51,7 +51,12 @@ def test_short_run_lowers_the_loss_and_writes_its_files(records4: list[GraspReco
     history = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [h["epoch"] for h in history] == [1, 2, 3, 4]
     assert history[-1]["train_loss"] < history[0]["train_loss"]
-    assert last["epoch"] == 4 and 0.0 <= last["val_grasp_accuracy"] <= 1.0
+    assert last["epoch"] == 4
+    # The logged validation accuracy is the rectangle metric of the saved model on the validation views.
+    model, _ = load_checkpoint(tmp_path / "last.pt")
+    views = GraspViews(load_samples(records4[:2]), tiny_alexnet().preprocess_spec(), [], train=False)
+    ev = evaluate(model, torch.utils.data.DataLoader(views, batch_size=2, collate_fn=collate), "direct", 64, [])
+    assert last["val_grasp_accuracy"] == ev["grasp_accuracy"] and last["val_images"] == 2
     assert history[0]["train_images_per_s"] > 0
     for name in ("last.pt", "best.pt", "curves.png"):
         assert (tmp_path / name).stat().st_size > 0

@@ -208,9 +208,14 @@ def time_per_image(model: torch.nn.Module, x: torch.Tensor, repeats: int = 20) -
     return 1000 * min(times)
 
 
-def fold_result(f: int, n_train: int, ev: dict[str, Any], seconds: float) -> dict[str, Any]:
+def fold_result(
+    f: int, n_train: int, ev: dict[str, Any], seconds: float, test_ids: Sequence[str] = ()
+) -> dict[str, Any]:
+    """One fold's entry of the report; ``test_ids`` and ``ev["correct"]`` say which test image scored."""
     return {
         "fold": f,
+        "test_ids": list(test_ids),
+        "correct_per_image": [bool(c) for c in ev.get("correct", [])],
         "train_images": n_train,
         "test_images": ev["images"],
         "grasp_accuracy": ev["grasp_accuracy"],
@@ -347,7 +352,8 @@ def run_cached(
                     cfg.input_size,
                     categories,
                 )
-                folds.append(fold_result(f, len(tr) + len(extra), ev, time.perf_counter() - t1))
+                ids = [records[i].image_id for i in te]
+                folds.append(fold_result(f, len(tr) + len(extra), ev, time.perf_counter() - t1, ids))
                 if ms is None:
                     ms = time_per_image(GraspNet(mcfg, backbone, head), x_timing)
                 print(f"{kind.name} {split} fold {f}: grasp accuracy {ev['grasp_accuracy']:.3f}", file=sys.stderr)
@@ -397,7 +403,8 @@ def run_finetune(
                 test_samples = load_samples(test_records)
 
                 ev = test_fold(model, test_samples, mcfg, fold_cats, depth=True)
-                result = fold_result(f, len(train_records), ev, time.perf_counter() - t1)
+                ids = [r.image_id for r in test_records]
+                result = fold_result(f, len(train_records), ev, time.perf_counter() - t1, ids)
                 if cfg.eval_no_depth:
                     nd = test_fold(model, test_samples, mcfg, fold_cats, depth=False)
                     result["no_depth_grasp_accuracy"] = nd["grasp_accuracy"]
@@ -533,7 +540,8 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     return p
 
 
-def main(args: argparse.Namespace) -> dict[str, Any]:
+def main(args: argparse.Namespace, command: str | None = None) -> dict[str, Any]:
+    """``grasp-cv``; ``command`` is what the report records as its command line (default: this process's)."""
     cfg = CVConfig(
         data=list(args.data),
         extra=list(args.extra),
@@ -573,8 +581,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         depth_dropout=args.depth_dropout,
         eval_no_depth=args.eval_no_depth,
     )
-    command = shlex.join(["grasp-cv", *sys.argv[1:]])
-    report = run(cfg, command)
+    report = run(cfg, command if command is not None else shlex.join(["grasp-cv", *sys.argv[1:]]))
     print(markdown_table(report), end="")
     print(f"wall time {report['wall_seconds']:.0f} s; written to {Path(cfg.out) / 'cv.json'}")
     return report

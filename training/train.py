@@ -116,13 +116,16 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
     return model_cfg, cfg
 
 
-def main(args: argparse.Namespace) -> dict[str, Any]:
-    """``grasp-train``: one process, or (under ``torchrun``) one rank of a data-parallel run."""
+def main(args: argparse.Namespace, command: str | None = None) -> dict[str, Any]:
+    """``grasp-train``: one process, or (under ``torchrun``) one rank of a data-parallel run.
+
+    ``command``: what to record as the run's command line (default: this process's own).
+    """
     with process_group() as world:
-        return run(args, world)
+        return run(args, world, command)
 
 
-def run(args: argparse.Namespace, world: World) -> dict[str, Any]:
+def run(args: argparse.Namespace, world: World, command: str | None = None) -> dict[str, Any]:
     from training.data.sources import parse_sources
 
     model_cfg, cfg = configs_from_args(args)
@@ -146,7 +149,8 @@ def run(args: argparse.Namespace, world: World) -> dict[str, Any]:
                 "--classify needs categories, but no training image has one (Cornell objects.csv has them)"
             )
         model_cfg = dataclasses.replace(model_cfg, num_classes=len(categories))
-    command = shlex.join(["grasp-train", *sys.argv[1:]]) if sys.argv else ""
+    if command is None:
+        command = shlex.join(["grasp-train", *sys.argv[1:]]) if sys.argv else ""
     try:
         return fit(model_cfg, cfg, train_records, val_records, categories, resume, command)
     except NonFiniteLossError as exc:
