@@ -171,7 +171,7 @@ def build_card(
         onnx=onnx_info,
         training=training,
         evaluation=evaluation,
-        parity=parity,
+        parity=portable(jsonable(parity)),
         created=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     ).check()
 
