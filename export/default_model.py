@@ -109,10 +109,11 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
         from training.cv import main as cv_main
 
         cv_common = [
-            "--mode", "finetune", "--models", "dense", "--epochs", str(a.finetune_epochs),
+            "--mode", "finetune", "--epochs", str(a.finetune_epochs),
             "--eval-no-depth", *[x for x in common if x not in ("--head", "dense")], *finetune,
         ]  # fmt: skip
-        cornell_cv = ["--data", cornell, "--extra", jacquard, "--folds", str(a.cornell_folds)]
+        # Cornell's objects.csv has categories: the bundled model's class head is cross-validated with them.
+        cornell_cv = ["--data", cornell, "--extra", jacquard, "--folds", str(a.cornell_folds), "--models", "dense+cls"]
         runs = {
             "cornell-object": [*cornell_cv, "--split", "object"],
             "jacquard-object": [
@@ -124,6 +125,8 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
                 "object",
                 "--folds",
                 str(a.jacquard_folds),
+                "--models",
+                "dense",
             ],
             "cornell-image": [*cornell_cv, "--split", "image"],
         }  # object-wise first: unseen objects are what the model is judged by
@@ -132,18 +135,17 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
             _progress(f"stage 2: cross-validation {name} -> {out}")
             argv = [*runs[name], *cv_common, "--out", str(out)]
             cv_reports[name] = cv_main(cv_parser().parse_args(argv), command=shlex.join(["grasp-cv", *argv]))
-    else:
-        for name in CV_RUNS:
-            f = work / f"cv-{name}" / "cv.json"
-            if f.is_file():
-                cv_reports[name] = json.loads(f.read_text())
+    for name in CV_RUNS:  # cross-validations run earlier into the same work folder go on the card too
+        f = work / f"cv-{name}" / "cv.json"
+        if name not in cv_reports and f.is_file():
+            cv_reports[name] = json.loads(f.read_text())
 
     if a.until == "cv":
         return {"cv": {k: _cv_summary(r) for k, r in cv_reports.items()}}
     _progress("stage 3: final fine-tuning on every Cornell and Jacquard image")
     final = _train(
         work / "final",
-        ["--data", cornell, jacquard, "--val-fraction", "0", "--validate", "last", *common, *finetune],
+        ["--data", cornell, jacquard, "--val-fraction", "0", "--validate", "last", "--classify", *common, *finetune],
         a.finetune_epochs,
     )
 

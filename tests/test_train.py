@@ -16,7 +16,7 @@ from training.data.synthetic import generate
 from training.evaluation import evaluate
 from training.features import cache_features, feature_batches
 from training.loop import TrainConfig, fit, train_one_epoch
-from training.losses import LossWeights
+from training.losses import LossWeights, grasp_loss
 from training.models import ModelConfig, build_head, build_model, load_checkpoint, read_checkpoint
 from training.optim import freeze, make_optimizer
 from training.train import get_args_parser, main
@@ -169,15 +169,21 @@ def test_dense_head_overfits_four_images(records4: list[GraspRecord]) -> None:
     mcfg = ModelConfig(head="dense", input_size=96, head_channels=32)
     model = build_model(mcfg)
     freeze(model.backbone)
+    model.backbone.eval()
     views = GraspViews(load_samples(records4), mcfg.preprocess_spec(), [], train=False)
     batch = next(iter(torch.utils.data.DataLoader(views, batch_size=4, collate_fn=collate)))
+    with torch.no_grad():  # a frozen encoder in eval mode gives the same features every step: compute them once
+        feats = model.backbone(batch.x)
     opt = make_optimizer(model.head.parameters(), TrainConfig(lr=5e-3, optimizer="adamw", weight_decay=0.0))
-    gen = torch.Generator().manual_seed(0)
-    first = None
-    for epoch in range(150):
-        m = train_one_epoch(model, [batch], opt, "dense", 96, LossWeights(), gen, epoch, frozen=model.backbone)
-        first = first or m["train_loss"]
-    assert m["train_loss"] < 0.3 * first
+    model.head.train()
+    losses = []
+    for _ in range(150):
+        loss, _parts = grasp_loss("dense", model.head(feats), batch.gt, batch.count, None, 96)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.3 * losses[0]
     ev = evaluate(model, [batch], "dense", 96, [])
     assert ev["images"] == 4
     assert ev["correct"] == [True] * 4, ev

@@ -50,13 +50,14 @@ from training.precision import PRECISIONS
 from training.views import GraspViews, categories_of, collate, load_samples
 
 MODES = ("cached", "finetune")
-HEAD_KINDS = ("direct", "direct+cls", "multigrasp", "multigrasp+cls", "dense")
+HEAD_KINDS = ("direct", "direct+cls", "multigrasp", "multigrasp+cls", "dense", "dense+cls")
 KIND_TITLES = {
     "direct": "Direct regression",
     "direct+cls": "Regression + classification",
     "multigrasp": "MultiGrasp",
     "multigrasp+cls": "MultiGrasp + classification",
     "dense": "Dense (pixel-wise)",
+    "dense+cls": "Dense + classification",
 }
 # Table I of the paper (detection accuracy) and its classification accuracy for regression + classification.
 PAPER = {
@@ -284,12 +285,13 @@ def run_cached(
     samples = load_samples(records, cfg.progress)
 
     def cached(name: str, recs: Sequence[GraspRecord], make: Any) -> FeatureCache:
-        # Features depend only on the images, the views and the backbone input: reuse them across runs.
+        # Features depend on the images, the views, the preprocessing and the backbone's weights: the key holds
+        # all of them, so a changed normalisation or weights file never reads stale features.
         if not cfg.cache_dir:
             return make()
         key = json.dumps(
-            [name, [str(r.rgb_path) for r in recs], cfg.views, cfg.extra_views, cfg.seed, cfg.input_size,
-             cfg.layout, cfg.max_translation, cfg.max_rotation_deg, categories]
+            [name, [str(r.rgb_path) for r in recs], cfg.views, cfg.extra_views, cfg.seed, spec.to_dict(),
+             cfg.max_translation, cfg.max_rotation_deg, categories, weights_sha256()]
         )  # fmt: skip
         path = Path(cfg.cache_dir) / f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
         if path.is_file():
@@ -362,7 +364,18 @@ def run_cached(
     return {"results": results, "feature_seconds": feature_seconds, "categories": categories}
 
 
-def test_fold(
+def weights_sha256() -> str:
+    """Checksum of the ImageNet weights file the pretrained backbone loads."""
+    from training.models.efficientnet import weights_path
+
+    h = hashlib.sha256()
+    with open(weights_path(), "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def evaluate_fold(
     model: torch.nn.Module, samples: Sequence[Any], mcfg: ModelConfig, categories: Sequence[str], depth: bool
 ) -> dict[str, Any]:
     """The rectangle metric on a fold's test-time views, with depth or as an RGB-only camera sees them."""
@@ -402,11 +415,11 @@ def run_finetune(
                 model, _ = load_checkpoint(out / "last.pt")
                 test_samples = load_samples(test_records)
 
-                ev = test_fold(model, test_samples, mcfg, fold_cats, depth=True)
+                ev = evaluate_fold(model, test_samples, mcfg, fold_cats, depth=True)
                 ids = [r.image_id for r in test_records]
                 result = fold_result(f, len(train_records), ev, time.perf_counter() - t1, ids)
                 if cfg.eval_no_depth:
-                    nd = test_fold(model, test_samples, mcfg, fold_cats, depth=False)
+                    nd = evaluate_fold(model, test_samples, mcfg, fold_cats, depth=False)
                     result["no_depth_grasp_accuracy"] = nd["grasp_accuracy"]
                     result["no_depth_correct"] = round(nd["grasp_accuracy"] * nd["images"])
                 folds.append(result)

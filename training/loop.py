@@ -200,6 +200,22 @@ def make_checkpoint(
     }
 
 
+def init_from(model: GraspNet, path: str) -> None:
+    """Start ``model`` from the weights of checkpoint ``path``, whose network must be the same but for the
+    class head: a model pretrained without categories can be fine-tuned with them (that head starts fresh)."""
+    init = read_checkpoint(path)
+    ignore = {"pretrained", "num_classes"}
+    mine = {k: v for k, v in model.cfg.to_dict().items() if k not in ignore}
+    theirs = {k: v for k, v in init["config"].items() if k not in ignore}
+    if mine != theirs:
+        diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        raise SystemExit(f"--init {path}: its model config differs from this run's in {diff}")
+    state = {k: v for k, v in init["model"].items() if ".classify." not in k}
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if unexpected or any(".classify." not in k for k in missing):
+        raise SystemExit(f"--init {path}: weights do not fit (missing {missing}, unexpected {unexpected})")
+
+
 def fit(
     model_cfg: ModelConfig,
     cfg: TrainConfig,
@@ -223,10 +239,7 @@ def fit(
     spec = model_cfg.preprocess_spec()
     model = build_model(model_cfg)
     if cfg.init and resume is None:
-        init = read_checkpoint(cfg.init)
-        if init["config"] != model_cfg.to_dict() | {"pretrained": init["config"].get("pretrained")}:
-            raise SystemExit(f"--init {cfg.init}: its model config {init['config']} does not match this run's")
-        model.load_state_dict(init["model"])
+        init_from(model, cfg.init)
     if cfg.freeze_backbone:
         freeze(model.backbone)
     freeze_encoder_blocks(model, cfg.freeze_blocks)
