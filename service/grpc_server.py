@@ -56,11 +56,13 @@ def image_from_proto(img: pb.Image, what: str, max_pixels: int) -> ImageIn:
     if c < 1 or c > 4:
         raise BadInput(f"{what}: raw channels must be 1 to 4, got {c}")
     expected = h * w * c * np.dtype(dtype).itemsize
-    if len(raw.data) != expected:
+    # Each read of a bytes field copies it out of the message: read it once (a frame is megabytes).
+    data = raw.data
+    if len(data) != expected:
         raise BadInput(
-            f"{what}: raw data has {len(raw.data)} bytes but {h}x{w}x{c} {np.dtype(dtype).name} needs {expected}"
+            f"{what}: raw data has {len(data)} bytes but {h}x{w}x{c} {np.dtype(dtype).name} needs {expected}"
         )
-    arr = np.frombuffer(raw.data, dtype=dtype)
+    arr = np.frombuffer(data, dtype=dtype)
     return arr.reshape(h, w) if c == 1 else arr.reshape(h, w, c)
 
 
@@ -118,9 +120,12 @@ def parse_request(data: bytes | pb.DetectRequest) -> pb.DetectRequest:
         raise BadInput("the request is not a valid grasp.v1.DetectRequest message") from None
 
 
-async def _parsed(it: AsyncIterator[bytes | pb.DetectRequest]) -> AsyncIterator[pb.DetectRequest]:
+async def _parsed(it: AsyncIterator[bytes | pb.DetectRequest]) -> AsyncIterator[tuple[pb.DetectRequest, float]]:
+    """Each frame, parsed, with the seconds its parsing took."""
     async for raw in it:
-        yield parse_request(raw)
+        t0 = time.perf_counter()
+        req = parse_request(raw)
+        yield req, time.perf_counter() - t0
 
 
 def _request_id(context: grpc.aio.ServicerContext) -> str:
@@ -137,14 +142,16 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
         self.metrics = detector.metrics
 
     async def _run(
-        self, req: pb.DetectRequest, context: grpc.aio.ServicerContext, skipped: int = 0
+        self, req: pb.DetectRequest, context: grpc.aio.ServicerContext, skipped: int = 0, parse_s: float = 0.0
     ) -> pb.DetectResponse:
         s = self.settings
+        t0 = time.perf_counter()
         rgb = image_from_proto(req.rgb, "rgb", s.max_image_pixels)
         # Unset, or set with no data: no depth sent (the pipeline checks the model's card allows that).
         sent = req.HasField("depth") and req.depth.WhichOneof("data") is not None
         depth = image_from_proto(req.depth, "depth", s.max_image_pixels) if sent else None
         opts = options_from_proto(req, s.default_top_k)
+        self.metrics.observe_stages({"parse": parse_s + time.perf_counter() - t0})
         det = await self.detector.detect(rgb, depth, opts, self.detector.deadline(context.time_remaining()))
         card = det.model or self.detector.card
         return detection_to_proto(det, card.name, card.version, req.sequence, skipped)
@@ -165,7 +172,9 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
         code = grpc.StatusCode.OK
         try:
             context.set_trailing_metadata((("x-request-id", rid),))
-            return await self._run(parse_request(request), context)
+            t_parse = time.perf_counter()
+            req = parse_request(request)
+            return await self._run(req, context, parse_s=time.perf_counter() - t_parse)
         except ServiceError as exc:
             code = exc.grpc_code
             self._reject(exc)
@@ -186,7 +195,7 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
         frames = skipped_total = 0
         it = _parsed(request_iterator).__aiter__()
         try:
-            first = await it.__anext__()
+            first, first_parse_s = await it.__anext__()
         except StopAsyncIteration:
             self._observe("StreamDetect", code, t_stream, rid, frames=0, skipped_frames=0)
             return
@@ -200,27 +209,27 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
         window = asyncio.Semaphore(self.settings.stream_window)
         tasks: asyncio.Queue[asyncio.Task[pb.DetectResponse] | None] = asyncio.Queue()
         # Freshest mode: one slot, overwritten by each new frame; overwritten frames are skipped.
-        fresh: dict[str, Any] = {"frame": first, "skipped": 0, "ended": False}
+        fresh: dict[str, Any] = {"frame": (first, first_parse_s), "skipped": 0, "ended": False}
         arrived = asyncio.Event()
         freshest = first.freshest_only
 
         async def read_ordered() -> None:
             try:
                 await window.acquire()
-                tasks.put_nowait(loop.create_task(self._frame(first, context)))
-                async for req in it:
+                tasks.put_nowait(loop.create_task(self._frame(first, context, parse_s=first_parse_s)))
+                async for req, parse_s in it:
                     await window.acquire()
-                    tasks.put_nowait(loop.create_task(self._frame(req, context)))
+                    tasks.put_nowait(loop.create_task(self._frame(req, context, parse_s=parse_s)))
             finally:
                 tasks.put_nowait(None)
 
         async def read_freshest() -> None:
             try:
-                async for req in it:
+                async for item in it:
                     if fresh["frame"] is not None:
                         fresh["skipped"] += 1
                         self.metrics.skipped_frames.inc()
-                    fresh["frame"] = req
+                    fresh["frame"] = item
                     arrived.set()
             finally:
                 fresh["ended"] = True
@@ -233,13 +242,13 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
                     while fresh["frame"] is None and not fresh["ended"]:
                         arrived.clear()
                         await arrived.wait()
-                    req = fresh["frame"]
-                    if req is None:
+                    item = fresh["frame"]
+                    if item is None:
                         break
                     fresh["frame"] = None
                     skipped, fresh["skipped"] = fresh["skipped"], 0
                     skipped_total += skipped
-                    resp = await self._frame(req, context, skipped)
+                    resp = await self._frame(item[0], context, skipped, parse_s=item[1])
                 else:
                     task = await tasks.get()
                     if task is None:
@@ -269,12 +278,12 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
             self._observe("StreamDetect", code, t_stream, rid, frames=frames, skipped_frames=skipped_total)
 
     async def _frame(
-        self, req: pb.DetectRequest, context: grpc.aio.ServicerContext, skipped: int = 0
+        self, req: pb.DetectRequest, context: grpc.aio.ServicerContext, skipped: int = 0, parse_s: float = 0.0
     ) -> pb.DetectResponse:
         t0 = time.perf_counter()
         code = grpc.StatusCode.OK
         try:
-            return await self._run(req, context, skipped)
+            return await self._run(req, context, skipped, parse_s)
         except ServiceError as exc:
             code = exc.grpc_code
             raise
@@ -286,8 +295,15 @@ class GraspDetectorServicer(pb_grpc.GraspDetectorServicer):
 
 def add_servicer(servicer: GraspDetectorServicer, server: grpc.aio.Server) -> None:
     """As the generated ``add_GraspDetectorServicer_to_server``, but requests arrive as bytes (see
-    :func:`parse_request`)."""
-    out = pb.DetectResponse.SerializeToString
+    :func:`parse_request`), and encoding the answer is timed (stage ``encode``)."""
+    stage = servicer.metrics.stage_duration.labels("encode")
+
+    def out(resp: pb.DetectResponse) -> bytes:
+        t0 = time.perf_counter()
+        data = resp.SerializeToString()
+        stage.observe(time.perf_counter() - t0)
+        return data
+
     handlers = {
         "Detect": grpc.unary_unary_rpc_method_handler(servicer.Detect, response_serializer=out),
         "StreamDetect": grpc.stream_stream_rpc_method_handler(servicer.StreamDetect, response_serializer=out),

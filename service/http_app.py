@@ -14,12 +14,12 @@ import time
 import uuid
 from typing import Any
 
+import orjson
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -28,6 +28,7 @@ from service.auth import ApiKeyMiddleware
 from service.demo import install_demo
 from service.errors import BadInput, BadRequest, ServiceError, TooLarge, UnsupportedMediaType
 from service.metrics import CONTENT_TYPE, Metrics
+from service.multipart import parse_form
 from service.pipeline import Camera, Detector, Options, detection_json
 from service.settings import Settings
 
@@ -109,6 +110,16 @@ class ErrorDetail(BaseModel):
 
 class ErrorBody(BaseModel):
     error: ErrorDetail
+
+
+class JSONBytes(Response):
+    """JSON by orjson: several times faster than ``json.dumps`` on the float lists of a detection, and it
+    writes NaN as ``null`` instead of refusing it."""
+
+    media_type = "application/json"
+
+    def render(self, content: Any) -> bytes:
+        return orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
@@ -212,8 +223,7 @@ def _validation_message(exc: ValidationError | RequestValidationError) -> str:
     return "; ".join(parts)
 
 
-async def _parse_json(request: Request) -> tuple[bytes, bytes | None, Options]:
-    body = await request.body()
+def _parse_json(body: bytes) -> tuple[bytes, bytes | None, Options]:
     try:
         req = GraspRequestJSON.model_validate_json(body)
     except ValidationError as exc:
@@ -234,59 +244,70 @@ def form_number(value: Any, name: str, kind: type) -> Any:
         raise BadInput(f"{name} must be a {kind.__name__}, got {value[:40]!r}") from None
 
 
-async def _parse_form(request: Request) -> tuple[bytes, bytes | None, Options]:
-    form = await request.form(max_files=2, max_fields=len(FORM_FIELDS), max_part_size=64 * 1024)
-    try:
-        unknown = set(form.keys()) - FORM_FIELDS
-        if unknown:
-            raise BadInput(
-                f"unknown form fields: {', '.join(sorted(unknown))} (allowed: {', '.join(sorted(FORM_FIELDS))})"
-            )
-        files: dict[str, bytes] = {}
-        for name in ("rgb", "depth"):
-            f = form.get(name)
-            if f is None:
-                if name == "depth":  # whether the model may go without is the pipeline's call (its card)
-                    continue
-                raise BadInput(f"{name}: missing file")
-            if not isinstance(f, UploadFile):
-                raise BadInput(f"{name} must be sent as a file part (with a filename)")
-            files[name] = await f.read()
-        top_k = form_number(form.get("top_k", "5"), "top_k", int)
-        ds = form.get("depth_scale")
-        depth_scale = None if ds is None else form_number(ds, "depth_scale", float)
-        if depth_scale is not None and not depth_scale > 0:
-            raise BadInput("depth_scale must be a positive number")
-        cam = None
-        if (raw_cam := form.get("camera")) is not None:
-            if not isinstance(raw_cam, str):
-                raise BadInput("camera must be a JSON form field {fx, fy, cx, cy}")
-            try:
-                cm = CameraModel.model_validate_json(raw_cam)
-            except ValidationError as exc:
-                raise BadInput("camera: " + _validation_message(exc)) from None
-            cam = Camera(**cm.model_dump())
-        frame_id = form.get("frame_id", "")
-        if not isinstance(frame_id, str) or len(frame_id) > 256:
-            raise BadInput("frame_id must be a string of at most 256 characters")
-        return files["rgb"], files.get("depth"), Options(top_k, depth_scale, cam, frame_id)
-    finally:
-        await form.close()
+def _parse_form(body: bytes, content_type: str) -> tuple[bytes, bytes | None, Options]:
+    form = parse_form(body, content_type, max_files=2, max_fields=len(FORM_FIELDS), max_part_size=64 * 1024)
+    unknown = set(form) - FORM_FIELDS
+    if unknown:
+        raise BadInput(f"unknown form fields: {', '.join(sorted(unknown))} (allowed: {', '.join(sorted(FORM_FIELDS))})")
+    files: dict[str, bytes] = {}
+    for name in ("rgb", "depth"):
+        f = form.get(name)
+        if f is None:
+            if name == "depth":  # whether the model may go without is the pipeline's call (its card)
+                continue
+            raise BadInput(f"{name}: missing file")
+        if f.filename is None:
+            raise BadInput(f"{name} must be sent as a file part (with a filename)")
+        files[name] = f.data
+
+    def field(name: str) -> str | None:
+        part = form.get(name)
+        if part is not None and part.filename is not None:
+            raise BadInput(f"{name} must be a plain form field")
+        return None if part is None else part.value
+
+    tk = field("top_k")
+    top_k = form_number("5" if tk is None else tk, "top_k", int)
+    ds = field("depth_scale")
+    depth_scale = None if ds is None else form_number(ds, "depth_scale", float)
+    if depth_scale is not None and not depth_scale > 0:
+        raise BadInput("depth_scale must be a positive number")
+    cam = None
+    if (raw_cam := form.get("camera")) is not None:
+        if raw_cam.filename is not None:
+            raise BadInput("camera must be a JSON form field {fx, fy, cx, cy}")
+        try:
+            cm = CameraModel.model_validate_json(raw_cam.value)
+        except ValidationError as exc:
+            raise BadInput("camera: " + _validation_message(exc)) from None
+        cam = Camera(**cm.model_dump())
+    frame_part = form.get("frame_id")
+    if frame_part is not None and (frame_part.filename is not None or len(frame_part.value) > 256):
+        raise BadInput("frame_id must be a string of at most 256 characters")
+    frame_id = "" if frame_part is None else frame_part.value
+    return files["rgb"], files.get("depth"), Options(top_k, depth_scale, cam, frame_id)
 
 
-async def parse_grasp_request(request: Request) -> tuple[bytes, bytes | None, Options]:
+async def parse_grasp_request(request: Request, metrics: Metrics | None = None) -> tuple[bytes, bytes | None, Options]:
     """The body of ``POST /v1/grasp`` (and of every endpoint that takes the same request): multipart or JSON.
 
-    Depth is ``None`` where the request left it out.
+    Depth is ``None`` where the request left it out. The body is read whole first (it is bounded by
+    ``max_body_bytes``) and parsed in memory: see :mod:`service.multipart`. ``metrics`` gets the
+    ``receive`` and ``parse`` stages.
     """
-    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if ctype == "multipart/form-data":
-        return await _parse_form(request)
-    if ctype == "application/json":
-        return await _parse_json(request)
-    raise UnsupportedMediaType(
-        f"content type {ctype or '(none)'!r} is not supported; send multipart/form-data or application/json"
-    )
+    content_type = request.headers.get("content-type", "")
+    ctype = content_type.split(";")[0].strip().lower()
+    if ctype not in ("multipart/form-data", "application/json"):
+        raise UnsupportedMediaType(
+            f"content type {ctype or '(none)'!r} is not supported; send multipart/form-data or application/json"
+        )
+    t0 = time.perf_counter()
+    body = await request.body()
+    t1 = time.perf_counter()
+    parsed = _parse_form(body, content_type) if ctype == "multipart/form-data" else _parse_json(body)
+    if metrics is not None:
+        metrics.observe_stages({"receive": t1 - t0, "parse": time.perf_counter() - t1})
+    return parsed
 
 
 # --------------------------------------------------------------------------- the app
@@ -376,11 +397,14 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
         # Refuse before reading and parsing the body: under overload, parsing bodies only to refuse them
         # would keep the event loop busy and delay every other connection.
         detector.admit()
-        rgb, depth, opts = await parse_grasp_request(request)
+        rgb, depth, opts = await parse_grasp_request(request, metrics)
         det = await detector.detect(
             rgb, depth, opts, detector.deadline(arrived=getattr(request.state, "arrived", None))
         )
-        return JSONResponse(detection_json(det, det.model or detector.card))
+        t0 = time.perf_counter()
+        resp = JSONBytes(detection_json(det, det.model or detector.card))
+        metrics.observe_stages({"encode": time.perf_counter() - t0})
+        return resp
 
     @app.get("/healthz", summary="Liveness")
     async def healthz() -> dict[str, str]:

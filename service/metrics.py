@@ -4,7 +4,10 @@
 
 * ``grasp_request_duration_seconds{protocol, method, status}`` histogram;
 * ``grasp_stage_duration_seconds{stage}`` histogram, stages ``decode``,
-  ``preprocess``, ``queue_wait``, ``inference``, ``postprocess``;
+  ``preprocess``, ``queue_wait``, ``inference``, ``postprocess`` and ``handoff`` (waits for a pool
+  thread and for the event loop: all in ``timing_ms``), and what ``timing_ms`` cannot hold: ``receive``
+  (reading the HTTP body), ``parse`` (multipart, JSON or protobuf parsing) and ``encode`` (the answer's
+  JSON or protobuf);
 * ``grasp_batch_size`` histogram of the batches run;
 * ``grasp_queue_depth`` gauge of requests waiting for inference;
 * ``grasp_inflight_requests`` gauge of requests anywhere in the pipeline;
@@ -21,7 +24,7 @@ from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
 BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 128)
-STAGES = ("decode", "preprocess", "queue_wait", "inference", "postprocess")
+STAGES = ("decode", "preprocess", "queue_wait", "inference", "postprocess", "handoff", "receive", "parse", "encode")
 
 CONTENT_TYPE = CONTENT_TYPE_LATEST
 

@@ -252,6 +252,8 @@ class _Prepared:
     depth: F32
     decode_s: float
     preprocess_s: float
+    started: float  # perf_counter() when the pool thread took it up, and when it handed it back
+    finished: float = 0.0
     result: BatchResult | None = None  # set when the model already ran inline (see MicroBatcher.try_inline)
 
 
@@ -418,11 +420,12 @@ class Detector:
         t1 = time.perf_counter()
         tensor, box = preprocess(rgb_a, depth_a, rt.spec)
         t2 = time.perf_counter()
-        prep = _Prepared(tensor, box, depth_a, t1 - t0, t2 - t1)
+        prep = _Prepared(tensor, box, depth_a, t1 - t0, t2 - t1, started=t0)
         # Alone in the pipeline (no other request decoding, none queued): nothing to batch with, so
         # run the model here rather than hand over to the batcher's thread and back.
         if self._upstream <= 1:
             prep.result = self.batcher.try_inline(tensor, deadline, rt.predict)
+        prep.finished = time.perf_counter()
         return prep
 
     async def detect(self, rgb: ImageIn, depth: ImageIn | None, opts: Options, deadline: float) -> Detection:
@@ -455,6 +458,7 @@ class Detector:
             )
         finally:
             self._upstream -= 1
+        t_back = time.perf_counter()
         res = prep.result or await self.batcher.submit(prep.tensor, deadline, rt.predict)
         t_post = time.perf_counter()
         params, scores, cats = rank(res.outputs, prep.box, rt.card, opts.top_k)
@@ -469,6 +473,8 @@ class Detector:
             "queue_wait": res.queue_s,
             "inference": res.inference_s,
             "postprocess": t_end - t_post,
+            # Thread hand-offs: waiting for a pool thread, and for the event loop to take the result back.
+            "handoff": (prep.started - t_start) + (t_back - prep.finished),
         }
         self.metrics.observe_stages(timing_s)
         timing_ms = {k: round(v * 1000.0, 3) for k, v in timing_s.items()}

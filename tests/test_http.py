@@ -201,8 +201,13 @@ def test_metrics_parse_as_prometheus_text(client, images) -> None:
         if s.name.endswith("_count") and s.labels.get("method") == "POST /v1/grasp" and s.labels["status"] == "200"
     ]
     assert req and req[0].labels["protocol"] == "http" and req[0].value >= 1
-    stages = {s.labels["stage"] for s in fams["grasp_stage_duration_seconds"].samples if s.name.endswith("_count")}
-    assert stages == {"decode", "preprocess", "queue_wait", "inference", "postprocess"}
+    counts = {
+        s.labels["stage"]: s.value for s in fams["grasp_stage_duration_seconds"].samples if s.name.endswith("_count")
+    }
+    pipeline = {"decode", "preprocess", "queue_wait", "inference", "postprocess", "handoff"}
+    assert set(counts) == pipeline | {"receive", "parse", "encode"}
+    # Every stage of an HTTP request was timed, the ones outside the pipeline (body, parsing, JSON) too.
+    assert all(counts[stage] >= 1 for stage in pipeline | {"receive", "parse", "encode"}), counts
     assert any(s.name == "grasp_batch_size_count" and s.value >= 1 for s in fams["grasp_batch_size"].samples)
     assert "grasp_queue_depth" in fams
     info = fams["grasp_model_info"].samples[0].labels
