@@ -6,7 +6,9 @@ environment after start-up.
 
 from __future__ import annotations
 
+import logging
 import os
+import sys
 from pathlib import Path
 
 from pydantic import Field, SecretStr, model_validator
@@ -34,6 +36,12 @@ class Settings(BaseSettings):
         description="requests waiting (for a decode thread or for inference); past it, new ones are refused at once",
     )
     request_timeout_ms: float = Field(default=2000.0, gt=0, description="per-request deadline, from arrival")
+    inference_stall_s: float = Field(
+        default=10.0,
+        gt=0,
+        description="a batch still running after this long marks the server not ready (a wedged session), "
+        "until it ends",
+    )
     retry_after_s: int = Field(default=1, ge=0, description="Retry-After sent with 503")
 
     intra_op_threads: int = Field(default=0, ge=0, description="onnxruntime intra-op threads; 0 = the machine's cores")
@@ -46,6 +54,12 @@ class Settings(BaseSettings):
     stream_window: int = Field(default=4, ge=1, description="frames of one StreamDetect stream processed at once")
 
     max_body_bytes: int = Field(default=32 * 1024 * 1024, ge=1024, description="largest HTTP request body")
+    max_inflight_body_bytes: int = Field(
+        default=64 * 1024 * 1024,
+        ge=1024,
+        description="HTTP request bodies being received or held at once, in bytes (each counts its Content-Length, "
+        "at least 64 KiB); a request that does not fit gets 503 before its body is read",
+    )
     max_image_pixels: int = Field(
         default=4096 * 4096, ge=1, description="largest image (width x height), checked first"
     )
@@ -84,6 +98,8 @@ class Settings(BaseSettings):
             raise ValueError("grpc_tls_cert and grpc_tls_key must be set together")
         if self.grpc_tls_client_ca is not None and self.grpc_tls_cert is None:
             raise ValueError("grpc_tls_client_ca needs grpc_tls_cert and grpc_tls_key")
+        if self.max_inflight_body_bytes < self.max_body_bytes:
+            raise ValueError("max_inflight_body_bytes must be at least max_body_bytes, or the largest bodies never fit")
         if self.api_key is not None:
             key = self.api_key.get_secret_value()
             if not key:
@@ -101,3 +117,20 @@ class Settings(BaseSettings):
             return max(1, len(os.sched_getaffinity(0)))
         except AttributeError:  # not on Linux
             return max(1, os.cpu_count() or 1)
+
+
+def apply_opencv_limits(settings: Settings) -> bool:
+    """Set OpenCV's own decoder pixel cap (``OPENCV_IO_MAX_IMAGE_PIXELS``) to ``settings.max_image_pixels``.
+
+    A second line of defence behind the header checks of :mod:`service.preprocess`: OpenCV reads the
+    variable once, when the library loads, so this must run before anything imports ``cv2`` (grasp-serve
+    calls it first thing). Returns ``False`` when ``cv2`` is already loaded and the cap could not be applied.
+    """
+    value = str(settings.max_image_pixels)
+    already = "cv2" in sys.modules and os.environ.get("OPENCV_IO_MAX_IMAGE_PIXELS") != value
+    os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = value
+    if already:
+        logging.getLogger("service.settings").warning(
+            "cv2 was imported before the pixel cap was set: OpenCV keeps its default (the header checks still apply)"
+        )
+    return not already
