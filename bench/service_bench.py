@@ -1,43 +1,60 @@
-"""Service benchmark: end-to-end latency against the in-process pipeline, and batching's throughput gain.
+"""Service benchmark: the served pipeline against the model and the bare pipeline, stage by stage, in one run.
 
-    python bench/service_bench.py [--model MODEL.onnx] [--requests 100] [--duration 10] [--concurrency 16]
+    python bench/service_bench.py [--model MODEL.onnx] [--requests 60] [--rounds 3] [--duration 6]
+                                  [--streams 8] [--clients 16] [--profile docs/profiles] [--json OUT]
 
-Prints, from one run on this machine (both servers up at once, every measurement split into
-alternating rounds so that other load on the machine weighs on both sides of each ratio):
+Two ``grasp-serve`` processes run side by side for the whole run (127.0.0.1, free ports): ``on`` with the
+default settings and ``off`` with ``GRASP_MAX_BATCH_SIZE=1``; every measurement is split into ``--rounds``
+alternating rounds, so that other load on this shared machine weighs on both sides of each ratio.
 
-1. in-process decode + preprocess + inference + rank, per image (PNG RGB +
-   16-bit PNG depth; and raw pixels), median over ``--requests``;
-2. ``grasp-serve`` (a subprocess) at concurrency 1: HTTP multipart with the
-   same PNGs, gRPC ``Detect`` with raw pixels; median latency and the ratio to (1);
-3. throughput at ``--concurrency`` for ``--duration`` seconds, batching on
-   (the default settings) against off (``GRASP_MAX_BATCH_SIZE=1``), HTTP and
-   gRPC raw, and the batch-size histogram of the batching server.
+1. **model**: the model alone in onnxruntime (the server's own session settings, ``OnnxRuntime``), batch
+   1 to 16: ms per batch and images/s; its batch-1 time and its best images/s.
+2. **latency at concurrency 1**, each transport against the same work done in-process (the *bare
+   pipeline*: ``decode_images`` + ``prepare`` + ``predict`` + ``rank`` on the same bytes or arrays): HTTP
+   multipart, HTTP JSON (base64), gRPC ``Detect`` raw pixels and encoded files, one gRPC ``StreamDetect``
+   stream of raw frames (one frame in flight, so its latency is per frame). For each, the server's own
+   breakdown, mean ms per request from its ``grasp_stage_duration_seconds`` (the stages of ``timing_ms``
+   plus what they miss: ``receive`` the body, ``parse`` multipart/JSON/protobuf, ``handoff`` between
+   threads, ``encode`` the answer), the server's own request time, and what is left: the client and
+   the sockets.
+3. **streams**: ``--streams`` raw ``StreamDetect`` streams (one frame in flight each) for ``--duration``
+   seconds: frames/s against the model's best images/s.
+4. **batching**: ``--clients`` closed-loop HTTP multipart clients, and as many gRPC raw ``Detect``
+   clients, against ``on`` and ``off``: req/s and their ratio, beside the model's own batching gain;
+   ``on``'s batch sizes.
+5. ``--profile DIR``: py-spy flame graphs of the ``on`` server under load from ``--profile-clients``
+   clients for ``--profile-seconds`` each: ``DIR/{http-multipart,http-json,grpc-raw,grpc-encoded}.svg``.
 
-Model: ``--model``, else the bundled default model, else a stand-in built by
-``tests/tiny_model.py`` (a 5-layer 96-channel conv stack, about as costly as
-EfficientNet-Lite0 fp32 here); the output says which.
+Payload: Cornell ``pcd0100`` (``../shared/data/cornell/01``) as stored: PNG RGB (402 kB) and float32 TIFF
+depth (1.2 MB); raw: uint8 RGB and float32 metres (2.1 MB). Without the data: a synthetic 640 x 480
+scene (PNG + 16-bit PNG). Model: ``--model``, else the bundled default model; the output names it.
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
+import contextlib
+import json
 import os
+import queue
+import shutil
 import statistics
+import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-import cv2
 import grpc
 import httpx
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-
 
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
@@ -48,224 +65,471 @@ from tests.launcher import ServeProcess  # noqa: E402
 
 CORNELL = REPO.parent / "shared" / "data" / "cornell" / "01"
 MSG = 16 * 1024 * 1024
+GRPC_OPTS = [("grpc.max_send_message_length", MSG), ("grpc.max_receive_message_length", MSG)]
+BATCHES = (1, 2, 4, 8, 16)
+#: Stages in the order a request meets them (service.metrics.STAGES).
+STAGE_ORDER = ("receive", "parse", "handoff", "decode", "preprocess", "queue_wait", "inference", "postprocess")
+TRANSPORTS = ("http-multipart", "http-json", "grpc-raw", "grpc-encoded", "grpc-stream")
 
 
-def pick_model(arg: Path | None, tmp: Path) -> tuple[Path, str]:
-    if arg is not None:
-        return arg, f"--model {arg}"
-    if DEFAULT_MODEL.exists():
-        return DEFAULT_MODEL, f"bundled default model {DEFAULT_MODEL}"
-    from tests.tiny_model import LABELS, make_model
-
-    path = make_model(tmp, "multigrasp", LABELS, name="standin", width=96)
-    return path, "stand-in: tests/tiny_model.py multigrasp conv stack, width 96 (no default model exists yet)"
+# --------------------------------------------------------------------------- payload
 
 
-def inputs() -> tuple[bytes, bytes, np.ndarray, np.ndarray, str]:
-    """640x480 PNG RGB and 16-bit PNG depth (mm), and the same as raw arrays."""
+@dataclass
+class Payload:
+    rgb_bytes: bytes
+    depth_bytes: bytes
+    rgb: np.ndarray
+    depth: np.ndarray
+    what: str
+    multipart: bytes = b""
+    multipart_type: str = ""
+    json_body: bytes = b""
+    raw_req: pb.DetectRequest = field(default_factory=pb.DetectRequest)
+    enc_req: pb.DetectRequest = field(default_factory=pb.DetectRequest)
+
+
+def payload() -> Payload:
     if (CORNELL / "pcd0100r.png").exists():
-        rgb_png = (CORNELL / "pcd0100r.png").read_bytes()
-        depth_m = cv2.imread(str(CORNELL / "pcd0100d.tiff"), cv2.IMREAD_UNCHANGED)
-        what = "Cornell pcd0100 (depth TIFF re-encoded as 16-bit PNG, mm)"
+        rgb_b = (CORNELL / "pcd0100r.png").read_bytes()
+        depth_b = (CORNELL / "pcd0100d.tiff").read_bytes()
+        what = "Cornell pcd0100 as stored: PNG RGB + float32 TIFF depth (m)"
     else:
         from tests.service_harness import png, scene
 
         rgb, depth_mm = scene()
-        rgb_png, depth_m = png(rgb), depth_mm.astype(np.float32) / 1000
-        what = "synthetic 640x480 scene"
-    depth_mm = np.clip(np.nan_to_num(depth_m) * 1000, 0, 65535).astype(np.uint16)
-    depth_png = cv2.imencode(".png", depth_mm)[1].tobytes()
-    rgb = cv2.imdecode(np.frombuffer(rgb_png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].copy()
-    return rgb_png, depth_png, rgb, depth_mm, what
+        rgb_b, depth_b = png(rgb), png(depth_mm)
+        what = "synthetic 640x480 scene: PNG RGB + 16-bit PNG depth (mm)"
+    rgb_a, depth_a = decode_images(rgb_b, depth_b)
+    p = Payload(rgb_b, depth_b, rgb_a, depth_a, what)
+    req = httpx.Request("POST", "http://x/", files={"rgb": ("r.png", rgb_b), "depth": ("d.tiff", depth_b)})
+    p.multipart, p.multipart_type = req.read(), req.headers["content-type"]
+    p.json_body = json.dumps(
+        {"rgb": base64.b64encode(rgb_b).decode(), "depth": base64.b64encode(depth_b).decode()}
+    ).encode()
+    h, w = depth_a.shape
+    p.raw_req = pb.DetectRequest(
+        rgb=pb.Image(raw=pb.RawImage(data=rgb_a.tobytes(), height=h, width=w, channels=3, dtype=pb.DTYPE_UINT8)),
+        depth=pb.Image(raw=pb.RawImage(data=depth_a.tobytes(), height=h, width=w, channels=1, dtype=pb.DTYPE_FLOAT32)),
+    )
+    p.enc_req = pb.DetectRequest(rgb=pb.Image(encoded=rgb_b), depth=pb.Image(encoded=depth_b))
+    return p
 
 
-def samples_ms(fn: Callable[[], object], n: int, warmup: int = 3) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1000)
-    return times
+# --------------------------------------------------------------------------- servers and clients
 
 
 class Served(ServeProcess):
-    """``grasp-serve`` on free ports (tests/launcher.py); ``grpc`` here is the ``host:port`` gRPC address."""
+    """``grasp-serve`` on free ports (tests/launcher.py)."""
 
     def __init__(self, model: Path, env: dict[str, str]) -> None:
         super().__init__(model, env=env, ready_timeout_s=120)
         self.start()
-        self.grpc = self.grpc_addr
 
-    def batch_histogram(self) -> dict[str, float]:
-        return {
-            labels.get("le", name.removeprefix("grasp_batch_size_")): v
-            for name, labels, v in self.metric_samples()
-            if name.startswith("grasp_batch_size")
-        }
+    def samples(self) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+        return {(n, tuple(sorted(lab.items()))): v for n, lab, v in self.metric_samples()}
 
     def close(self) -> None:
         self.stop(60)
 
 
-def http_body(rgb_png: bytes, depth_png: bytes) -> tuple[bytes, dict[str, str]]:
-    req = httpx.Request("POST", "http://x/", files={"rgb": ("r.png", rgb_png), "depth": ("d.png", depth_png)})
-    return req.read(), {"content-type": req.headers["content-type"]}
+def delta(after: dict[Any, float], before: dict[Any, float]) -> dict[Any, float]:
+    return {k: v - before.get(k, 0.0) for k, v in after.items()}
 
 
-def raw_request(rgb: np.ndarray, depth_mm: np.ndarray) -> pb.DetectRequest:
-    h, w = depth_mm.shape
-    return pb.DetectRequest(
-        rgb=pb.Image(raw=pb.RawImage(data=rgb.tobytes(), height=h, width=w, channels=3, dtype=pb.DTYPE_UINT8)),
-        depth=pb.Image(raw=pb.RawImage(data=depth_mm.tobytes(), height=h, width=w, channels=1, dtype=pb.DTYPE_UINT16)),
-    )
+def stage_means(d: dict[Any, float]) -> dict[str, float]:
+    """Mean ms per observation of each stage, from a delta of ``/metrics`` samples."""
+    sums: dict[str, float] = {}
+    counts: dict[str, float] = {}
+    for (name, labels), v in d.items():
+        lab = dict(labels)
+        if name == "grasp_stage_duration_seconds_sum":
+            sums[lab["stage"]] = v
+        elif name == "grasp_stage_duration_seconds_count":
+            counts[lab["stage"]] = v
+    return {s: 1000 * sums[s] / counts[s] for s in sums if counts.get(s)}
 
 
-def throughput(make_call: Callable[[], Callable[[], None]], concurrency: int, duration: float) -> tuple[float, int]:
-    """Closed loop: ``concurrency`` threads call as fast as they can for ``duration`` s. -> (req/s, errors)."""
-    stop = time.monotonic() + duration
+def request_mean(d: dict[Any, float], protocol: str, method: str) -> float | None:
+    total = n = 0.0
+    for (name, labels), v in d.items():
+        lab = dict(labels)
+        if lab.get("protocol") == protocol and lab.get("method") == method:
+            if name == "grasp_request_duration_seconds_sum":
+                total += v
+            elif name == "grasp_request_duration_seconds_count":
+                n += v
+    return 1000 * total / n if n else None
+
+
+def batch_counts(d: dict[Any, float]) -> tuple[float, float, dict[str, float]]:
+    """(batches, mean size, {le: batches}) from a delta of ``/metrics``."""
+    buckets = {}
+    n = s = 0.0
+    for (name, labels), v in d.items():
+        if name == "grasp_batch_size_bucket":
+            buckets[dict(labels)["le"]] = v
+        elif name == "grasp_batch_size_count":
+            n = v
+        elif name == "grasp_batch_size_sum":
+            s = v
+    return n, s / max(n, 1), buckets
+
+
+class StreamCaller:
+    """One ``StreamDetect`` stream with one frame in flight: each call sends a frame and waits for its answer."""
+
+    def __init__(self, target: str, req: pb.DetectRequest) -> None:
+        self.ch = grpc.insecure_channel(target, options=GRPC_OPTS)
+        self.req = req
+        self.q: queue.SimpleQueue[pb.DetectRequest | None] = queue.SimpleQueue()
+        self.answers = pb_grpc.GraspDetectorStub(self.ch).StreamDetect(iter(self.q.get, None))
+
+    def __call__(self) -> None:
+        self.q.put(self.req)
+        next(self.answers)
+
+    def close(self) -> None:
+        self.q.put(None)
+        with contextlib.suppress(Exception):
+            for _ in self.answers:
+                pass
+        self.ch.close()
+
+
+Caller = Callable[[], None]
+
+
+def callers(kind: str, srv: Served, p: Payload) -> Callable[[], tuple[Caller, Callable[[], None]]]:
+    """A factory of (call, close) for one client of ``kind``; every client has its own connection."""
+
+    def make() -> tuple[Caller, Callable[[], None]]:
+        if kind.startswith("http"):
+            c = httpx.Client(base_url=srv.http, timeout=30)
+            body, ctype = (
+                (p.multipart, p.multipart_type) if kind == "http-multipart" else (p.json_body, "application/json")
+            )
+
+            def post() -> None:
+                r = c.post("/v1/grasp", content=body, headers={"content-type": ctype})
+                if r.status_code != 200:
+                    raise RuntimeError(f"HTTP {r.status_code}: {r.text[:200]}")
+
+            return post, c.close
+        if kind == "grpc-stream":
+            s = StreamCaller(srv.grpc_addr, p.raw_req)
+            return s, s.close
+        ch = grpc.insecure_channel(srv.grpc_addr, options=GRPC_OPTS)
+        stub = pb_grpc.GraspDetectorStub(ch)
+        req = p.raw_req if kind == "grpc-raw" else p.enc_req
+        return (lambda: stub.Detect(req, timeout=30) and None), ch.close
+
+    return make
+
+
+def samples_ms(fn: Callable[[], object], n: int, warmup: int = 2) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1000)
+    return out
+
+
+def closed_loop(
+    make: Callable[[], tuple[Caller, Callable[[], None]]], concurrency: int, duration: float, warmup: float = 0.5
+) -> tuple[float, int]:
+    """``concurrency`` threads call as fast as they can; answers counted over ``duration`` s after ``warmup``."""
+    window = [0.0, 0.0]  # start, stop: set once every client is connected
     counts = [0] * concurrency
     errors = [0] * concurrency
+    ready = threading.Barrier(concurrency + 1)
+    go = threading.Event()
 
     def worker(i: int) -> None:
-        call = make_call()
-        while time.monotonic() < stop:
-            try:
-                call()
-                counts[i] += 1
-            except Exception:
-                errors[i] += 1
+        call, close = make()
+        try:
+            ready.wait()
+            go.wait()
+            start, stop = window
+            while time.monotonic() < stop:
+                try:
+                    call()
+                    # An answer counts when it arrives inside the window.
+                    if stop > time.monotonic() >= start:
+                        counts[i] += 1
+                except Exception:
+                    errors[i] += 1
+                    time.sleep(0.01)
+        finally:
+            close()
 
-    threads = [threading.Thread(target=worker, args=(i,)) for i in range(concurrency)]
-    t0 = time.monotonic()
+    threads = [threading.Thread(target=worker, args=(i,), daemon=True) for i in range(concurrency)]
     for t in threads:
         t.start()
+    ready.wait()
+    now = time.monotonic()
+    window[:] = [now + warmup, now + warmup + duration]
+    go.set()
     for t in threads:
-        t.join()
-    return sum(counts) / (time.monotonic() - t0), sum(errors)
+        t.join(duration + warmup + 60)
+    return sum(counts) / duration, sum(errors)
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def fmt_ms(v: float | None) -> str:
+    return "   -  " if v is None else f"{v:6.2f}"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path)
-    ap.add_argument("--requests", type=int, default=100, help="latency samples per measurement")
-    ap.add_argument("--duration", type=float, default=12.0, help="seconds per throughput measurement")
-    ap.add_argument("--concurrency", type=int, default=16)
-    ap.add_argument("--rounds", type=int, default=4, help="alternating rounds each measurement is split into")
+    ap.add_argument("--requests", type=int, default=60, help="latency samples per transport (over all rounds)")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds each measurement is split into")
+    ap.add_argument("--duration", type=float, default=6.0, help="seconds per throughput measurement (all rounds)")
+    ap.add_argument("--streams", type=int, default=8)
+    ap.add_argument("--clients", type=int, default=16)
+    ap.add_argument("--profile", type=Path, help="write py-spy flame graphs of the server under load here")
+    ap.add_argument("--profile-seconds", type=float, default=8.0)
+    ap.add_argument("--profile-clients", type=int, default=8)
+    ap.add_argument("--skip", default="", help="comma list of sections to skip: latency,streams,batching")
+    ap.add_argument("--env", action="append", default=[], help="KEY=VALUE for both servers (GRASP_...)")
+    ap.add_argument("--json", type=Path, help="write every figure here")
     args = ap.parse_args()
+    skip = set(filter(None, args.skip.split(",")))
+    env = dict(kv.split("=", 1) for kv in args.env)
 
-    tmp = Path(tempfile.mkdtemp(prefix="service_bench_"))
-    model, model_what = pick_model(args.model, tmp)
-    rgb_png, depth_png, rgb, depth_mm, data_what = inputs()
-    print(f"model: {model_what}")
-    print(f"input: {data_what}; rgb PNG {len(rgb_png) / 1e3:.0f} kB, depth PNG {len(depth_png) / 1e3:.0f} kB")
-    print(f"cpus: {os.cpu_count()}, load average before: {os.getloadavg()[0]:.2f}")
+    model = args.model or DEFAULT_MODEL
+    rt = OnnxRuntime(model, Settings(**{k.removeprefix("GRASP_").lower(): v for k, v in env.items()}))
+    card = rt.card
+    p = payload()
+    result: dict[str, Any] = {
+        "model": {
+            "path": str(model),
+            "name": card.name,
+            "version": card.version,
+            "head": card.head,
+            "backbone": card.backbone,
+            "precision": card.onnx.precision,
+            "sha256": card.onnx.sha256,
+        },
+        "payload": p.what,
+        "cpus": os.cpu_count(),
+        "load_before": os.getloadavg()[0],
+        "env": env,
+    }
+    print(f"model: {model} ({card.name} {card.version}, {card.backbone} {card.head} head, {card.onnx.precision})")
+    print(
+        f"payload: {p.what}; multipart body {len(p.multipart) / 1e6:.2f} MB, "
+        f"raw request {p.raw_req.ByteSize() / 1e6:.2f} MB"
+    )
+    print(f"cpus: {os.cpu_count()}, load average before: {os.getloadavg()[0]:.2f}; server env {env or 'defaults'}")
+    sys.stdout.flush()
 
-    settings = Settings()
-    rt = OnnxRuntime(model, settings)
+    x1 = prepare(p.rgb, p.depth, card)[0]
+    xs = {b: np.ascontiguousarray(np.broadcast_to(x1, (b, *x1.shape))) for b in BATCHES}
 
-    def in_process(rgb_in: object, depth_in: object) -> Callable[[], object]:
+    def bare(rgb_in: Any, depth_in: Any) -> Callable[[], object]:
         def run() -> object:
-            r, d = decode_images(rgb_in, depth_in)  # type: ignore[arg-type]
-            x, box = prepare(r, d, rt.card)
+            r, d = decode_images(rgb_in, depth_in)
+            x, box = prepare(r, d, card)
             out = rt.predict(x[None])
-            return rank({k: v[0] for k, v in out.items()}, box, rt.card, 5)
+            return rank({k: v[0] for k, v in out.items()}, box, card, 5)
 
         return run
 
-    spec = rt.spec
-    zeros = np.zeros((1, spec.channels, spec.input_size, spec.input_size), np.float32)
-    body, headers = http_body(rgb_png, depth_png)
-    req = raw_request(rgb, depth_mm)
-    # Both servers run from the start (an idle one costs nothing) and every measurement is taken in
-    # alternating rounds, so that other work on this machine weighs on both sides of each ratio alike.
-    servers = {"on": Served(model, {}), "off": Served(model, {"GRASP_MAX_BATCH_SIZE": "1"})}
+    def model_round(per_batch: dict[int, list[float]], runs: int = 24) -> None:
+        for b in BATCHES:
+            x = xs[b]
+            per_batch[b] += samples_ms(lambda: rt.predict(x), max(2, runs // b), warmup=1)  # noqa: B023
+
+    servers = {"on": Served(model, env), "off": Served(model, {**env, "GRASP_MAX_BATCH_SIZE": "1"})}
     try:
-        http_c = httpx.Client(base_url=servers["on"].http, timeout=30)
-        grpc_ch = grpc.insecure_channel(servers["on"].grpc, options=[("grpc.max_send_message_length", MSG)])
-        stub = pb_grpc.GraspDetectorStub(grpc_ch)
-
-        def http_once() -> None:
-            r = http_c.post("/v1/grasp", content=body, headers=headers)
-            assert r.status_code == 200, r.text
-
-        lat: dict[str, list[float]] = {k: [] for k in ("png", "raw", "infer", "http", "grpc")}
+        # ---------------------------------------------------------------- 1 + 2: model curve, latency
+        curve: dict[int, list[float]] = {b: [] for b in BATCHES}
+        lat: dict[str, list[float]] = {k: [] for k in ("bare-bytes", "bare-raw", *TRANSPORTS)}
+        stage_d: dict[str, dict[Any, float]] = {k: {} for k in TRANSPORTS}
         n = max(1, args.requests // args.rounds)
+        on = servers["on"]
+        made = {k: callers(k, on, p)() for k in TRANSPORTS} if "latency" not in skip else {}
         for _ in range(args.rounds):
-            lat["png"] += samples_ms(in_process(rgb_png, depth_png), n)
-            lat["http"] += samples_ms(http_once, n)
-            lat["raw"] += samples_ms(in_process(rgb, depth_mm), n)
-            lat["grpc"] += samples_ms(lambda: stub.Detect(req, timeout=30), n)
-            lat["infer"] += samples_ms(lambda: rt.predict(zeros), n)
-        http_c.close()
-        grpc_ch.close()
-        med = {k: statistics.median(v) for k, v in lat.items()}
+            model_round(curve)
+            if "latency" in skip:
+                continue
+            lat["bare-bytes"] += samples_ms(bare(p.rgb_bytes, p.depth_bytes), n)
+            lat["bare-raw"] += samples_ms(bare(p.rgb, p.depth), n)
+            for k in TRANSPORTS:
+                call = made[k][0]
+                call()  # warm (a stream opens on its first frame)
+                before = on.samples()
+                lat[k] += samples_ms(call, n, warmup=0)
+                for key, v in delta(on.samples(), before).items():
+                    stage_d[k][key] = stage_d[k].get(key, 0.0) + v
+        for _, close in made.values():
+            close()
+        ms = {b: statistics.median(v) for b, v in curve.items()}
+        ips = {b: b * 1000 / ms[b] for b in BATCHES}
+        best_b = max(ips, key=lambda b: ips[b])
+        result["model_curve"] = {str(b): {"ms": ms[b], "img_s": ips[b]} for b in BATCHES}
+        print(f"\n1. model alone (OnnxRuntime, the server's session settings), median of {args.rounds} rounds:")
+        for b in BATCHES:
+            print(f"   batch {b:2d}: {ms[b]:7.2f} ms  {ips[b]:6.1f} img/s  ({ips[b] / ips[1]:.2f}x batch 1)")
+        print(f"   batch-1 time {ms[1]:.2f} ms; best {ips[best_b]:.1f} img/s at batch {best_b}")
 
-        def make_http(srv: Served) -> Callable[[], Callable[[], None]]:
-            def make() -> Callable[[], None]:
-                c = httpx.Client(base_url=srv.http, timeout=30)
+        if "latency" not in skip:
+            med = {k: statistics.median(v) for k, v in lat.items() if v}
+            mean = {k: statistics.fmean(v) for k, v in lat.items() if v}
+            base = {
+                "http-multipart": "bare-bytes",
+                "http-json": "bare-bytes",
+                "grpc-encoded": "bare-bytes",
+                "grpc-raw": "bare-raw",
+                "grpc-stream": "bare-raw",
+            }
+            method = {
+                "http-multipart": ("http", "POST /v1/grasp"),
+                "http-json": ("http", "POST /v1/grasp"),
+                "grpc-raw": ("grpc", "Detect"),
+                "grpc-encoded": ("grpc", "Detect"),
+                "grpc-stream": ("grpc", "StreamDetect.frame"),
+            }
+            print(f"\n2. latency at concurrency 1, median of {n * args.rounds} ({args.rounds} alternating rounds):")
+            print(f"   bare pipeline in-process, bytes (decode+preprocess+inference+rank): {med['bare-bytes']:6.2f} ms")
+            print(f"   bare pipeline in-process, raw arrays:                                {med['bare-raw']:6.2f} ms")
+            result["latency"] = {"bare-bytes": med["bare-bytes"], "bare-raw": med["bare-raw"]}
+            hdr = "".join(f"{s[:9]:>10s}" for s in (*STAGE_ORDER, "encode"))
+            print(
+                f"   {'transport':15s}{'p50':>8s}{'/bare':>7s}{'/model':>7s}{'mean':>8s}{'server':>8s}{'rest':>7s}{hdr}"
+            )
+            for k in TRANSPORTS:
+                st = stage_means(stage_d[k])
+                srv_ms = request_mean(stage_d[k], *method[k])
+                # gRPC serialises the answer after the handler returns: add it to the server's time.
+                enc = st.get("encode", 0.0) if k.startswith("grpc") else 0.0
+                srv_total = None if srv_ms is None else srv_ms + enc
+                rest = None if srv_total is None else mean[k] - srv_total
+                r_bare, r_model = med[k] / med[base[k]], med[k] / ms[1]
+                cells = "".join(f"{fmt_ms(st.get(s)):>10s}" for s in (*STAGE_ORDER, "encode"))
+                print(
+                    f"   {k:15s}{med[k]:8.2f}{r_bare:6.2f}x{r_model:6.2f}x{mean[k]:8.2f}{fmt_ms(srv_total):>8s}"
+                    f"{fmt_ms(rest):>7s}{cells}"
+                )
+                result["latency"][k] = {
+                    "p50_ms": med[k],
+                    "mean_ms": mean[k],
+                    "vs_bare": r_bare,
+                    "vs_model_b1": r_model,
+                    "server_ms": srv_total,
+                    "client_and_sockets_ms": rest,
+                    "stages_ms": st,
+                }
+            print("   (stages: the server's mean ms per request; server: its own request time; rest: mean - server,")
+            print("    i.e. the client and the sockets. Targets: HTTP multipart <= 1.3x bare; stream <= 1.3x model b1)")
+        sys.stdout.flush()
 
-                def call() -> None:
-                    if c.post("/v1/grasp", content=body, headers=headers).status_code != 200:
-                        raise RuntimeError("non-200")
+        # ---------------------------------------------------------------- 3: streams
+        if "streams" not in skip:
+            fps: list[float] = []
+            model_best: list[float] = []
+            errs = 0
+            seg = args.duration / args.rounds
+            for _ in range(args.rounds):
+                best_ms = samples_ms(lambda: rt.predict(xs[best_b]), max(3, 48 // best_b), warmup=1)
+                model_best.append(best_b * 1000 / statistics.median(best_ms))
+                f, e = closed_loop(callers("grpc-stream", on, p), args.streams, seg)
+                fps.append(f)
+                errs += e
+            f_mean, m_mean = statistics.fmean(fps), statistics.fmean(model_best)
+            print(f"\n3. {args.streams} raw StreamDetect streams, one frame in flight each, {args.duration:.0f} s:")
+            per = ", ".join(f"{a:.0f}/{b:.0f}" for a, b in zip(fps, model_best, strict=True))
+            print(
+                f"   {f_mean:.1f} frames/s = {f_mean / m_mean:.2f}x the model's best ({m_mean:.1f} img/s at batch "
+                f"{best_b}, measured between the rounds; target >= 0.7x); errors {errs}; rounds fps/model {per}"
+            )
+            result["streams"] = {
+                "streams": args.streams,
+                "fps": f_mean,
+                "model_best_img_s": m_mean,
+                "model_best_batch": best_b,
+                "ratio": f_mean / m_mean,
+                "errors": errs,
+                "rounds": list(zip(fps, model_best, strict=True)),
+            }
+            sys.stdout.flush()
 
-                return call
+        # ---------------------------------------------------------------- 4: batching on / off
+        if "batching" not in skip:
+            seg = args.duration / args.rounds
+            got: dict[tuple[str, str], list[float]] = {}
+            errors: dict[tuple[str, str], int] = {}
+            before = on.samples()
+            for _ in range(args.rounds):
+                for kind in ("http-multipart", "grpc-raw"):
+                    for mode in ("on", "off"):
+                        rps, e = closed_loop(callers(kind, servers[mode], p), args.clients, seg)
+                        got.setdefault((kind, mode), []).append(rps)
+                        errors[(kind, mode)] = errors.get((kind, mode), 0) + e
+            nb, mean_b, buckets = batch_counts(delta(on.samples(), before))
+            model_gain = ips[best_b] / ips[1]
+            print(
+                f"\n4. batching at {args.clients} clients, {args.duration:.0f} s per mode "
+                f"({args.rounds} alternating rounds):"
+            )
+            result["batching"] = {"clients": args.clients, "model_gain": model_gain}
+            for kind in ("http-multipart", "grpc-raw"):
+                r_on, r_off = statistics.fmean(got[(kind, "on")]), statistics.fmean(got[(kind, "off")])
+                per = ", ".join(
+                    f"{x / max(y, 1e-9):.2f}" for x, y in zip(got[(kind, "on")], got[(kind, "off")], strict=True)
+                )
+                print(
+                    f"   {kind:15s} on {r_on:6.1f} req/s, off (GRASP_MAX_BATCH_SIZE=1) {r_off:6.1f} req/s "
+                    f"= {r_on / max(r_off, 1e-9):.2f}x"
+                    f" (per round {per}); errors {errors[(kind, 'on')]}/{errors[(kind, 'off')]}"
+                )
+                result["batching"][kind] = {"on": r_on, "off": r_off, "ratio": r_on / max(r_off, 1e-9), "rounds": per}
+            print(
+                f"   the model's own gain: {model_gain:.2f}x (batch {best_b} against batch 1); target for HTTP >= 1.5x"
+            )
+            sizes = []
+            prev = 0.0
+            for le, v in sorted(buckets.items(), key=lambda kv: float(kv[0])):
+                if v - prev:
+                    sizes.append(f"<={le.removesuffix('.0')}: {v - prev:.0f}")
+                prev = v
+            print(f"   'on' ran {nb:.0f} batches, mean size {mean_b:.2f}: {', '.join(sizes)}")
+            result["batching"]["on_batches"] = {"count": nb, "mean": mean_b}
+            sys.stdout.flush()
 
-            return make
-
-        def make_grpc(srv: Served) -> Callable[[], Callable[[], None]]:
-            def make() -> Callable[[], None]:
-                ch = grpc.insecure_channel(srv.grpc, options=[("grpc.max_send_message_length", MSG)])
-                stub = pb_grpc.GraspDetectorStub(ch)
-                return lambda: stub.Detect(req, timeout=30) and None
-
-            return make
-
-        done: dict[tuple[str, str], list[float]] = {}
-        errors: dict[tuple[str, str], int] = {}
-        seg = args.duration / args.rounds
-        for _ in range(args.rounds):
-            for proto, maker in (("http", make_http), ("grpc", make_grpc)):
-                for mode in ("on", "off"):
-                    rps, err = throughput(maker(servers[mode]), args.concurrency, seg)
-                    done.setdefault((proto, mode), []).append(rps)
-                    errors[(proto, mode)] = errors.get((proto, mode), 0) + err
-        hist = servers["on"].batch_histogram()
+        # ---------------------------------------------------------------- 5: profiles
+        if args.profile is not None:
+            spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
+            args.profile.mkdir(parents=True, exist_ok=True)
+            print(f"\n5. py-spy flame graphs, {args.profile_clients} clients, {args.profile_seconds:.0f} s each:")
+            for kind in ("http-multipart", "http-json", "grpc-raw", "grpc-encoded"):
+                out = args.profile / f"{kind}.svg"
+                rec = subprocess.Popen(
+                    [spy, "record", "--pid", str(on.pid), "--output", str(out), "--duration",
+                     str(round(args.profile_seconds)), "--rate", "200", "--nonblocking"],
+                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                )  # fmt: skip
+                time.sleep(0.5)
+                rps, e = closed_loop(callers(kind, on, p), args.profile_clients, args.profile_seconds - 1.0)
+                _, err = rec.communicate(timeout=args.profile_seconds + 60)
+                ok = out.exists() and rec.returncode == 0
+                print(f"   {kind:15s} {rps:6.1f} req/s, errors {e}: {out if ok else 'py-spy failed: ' + err[-300:]}")
     finally:
         for srv in servers.values():
             srv.close()
 
-    rounds = f"{args.rounds} alternating rounds"
-    print()
-    print(f"latency, concurrency 1, median of {n * args.rounds} ({rounds}):")
-    print(f"  in-process decode+preprocess+inference+rank, PNG:   {med['png']:7.2f} ms")
-    print(f"  in-process validate+preprocess+inference+rank, raw: {med['raw']:7.2f} ms")
-    print(f"  in-process inference alone (batch 1):               {med['infer']:7.2f} ms")
-    r_http, r_grpc = med["http"] / med["png"], med["grpc"] / med["raw"]
-    print(f"  HTTP multipart PNG:  {med['http']:7.2f} ms = {r_http:.2f}x in-process (target <= 1.3x)")
-    print(f"  gRPC raw pixels:     {med['grpc']:7.2f} ms = {r_grpc:.2f}x in-process (target <= 1.2x)")
-    print(f"throughput at concurrency {args.concurrency}, {args.duration:.0f} s per mode ({rounds}):")
-    for proto in ("http", "grpc"):
-        on, off = statistics.mean(done[(proto, "on")]), statistics.mean(done[(proto, "off")])
-        per_round = ", ".join(
-            f"{a / max(b, 1e-9):.2f}" for a, b in zip(done[(proto, "on")], done[(proto, "off")], strict=True)
-        )
-        print(
-            f"  {proto:4s} batching on {on:7.1f} req/s, off {off:7.1f} req/s = {on / max(off, 1e-9):.2f}x"
-            f" (target >= 1.5x; per round {per_round}); errors {errors[(proto, 'on')]} / {errors[(proto, 'off')]}"
-        )
-    count = hist.get("count", 0.0)
-    mean = hist.get("sum", 0) / max(count, 1)
-    print(f"batch sizes of the batching server (all its load): {count:.0f} batches, mean {mean:.2f}")
-    prev = 0.0
-    for le, v in hist.items():
-        if le in ("count", "sum", "created"):
-            continue
-        if v - prev:
-            print(f"  <= {le:>5s}: {v - prev:.0f}")
-        prev = v
-    print(f"load average after: {os.getloadavg()[0]:.2f}")
+    result["load_after"] = os.getloadavg()[0]
+    print(f"\nload average after: {os.getloadavg()[0]:.2f}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
     return 0
 
 

@@ -14,7 +14,9 @@ Rules:
 * a request whose deadline passes while it waits is dropped (never run) and
   gets :class:`DeadlineExceeded`; a caller waits at most until its deadline,
   whatever the model does (a wedged session answers nobody, but holds nobody);
-* one batch is in flight at a time;
+* at most ``lanes`` model runs are in flight at a time (batches and inline runs together; 1 by default),
+  each in its own thread: on a CPU, ``lanes`` single-threaded runs side by side keep every core on the
+  model where one run cannot (see README "Performance");
 * a future is set only if it is not done, so a cancelled caller is harmless;
 * an exception from the model fails every caller of that batch, and only them;
 * if the background task dies (a bug outside the per-batch ``try``), the
@@ -27,15 +29,16 @@ Rules:
 
 :meth:`MicroBatcher.try_inline` is the fast path for a request that is alone:
 called from the worker thread that just preprocessed it, it runs the model at
-once in that thread when nothing is queued and no batch is running (the same
-lock keeps one batch in flight), which saves two thread hand-offs per request
-at low load. Under load the queue is rarely empty and requests batch as usual.
+once in that thread when nothing is queued and a lane is free (it takes the lane
+like a batch does), which saves two thread hand-offs per request at low load.
+Under load the queue is rarely empty and requests batch as usual.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import threading
 import time
@@ -87,9 +90,10 @@ class MicroBatcher:
         metrics: Metrics | None = None,
         upstream: Callable[[], int] | None = None,
         stall_s: float | None = None,
+        lanes: int = 1,
     ) -> None:
-        if max_batch_size < 1 or max_queue < 1 or max_batch_delay_s < 0:
-            raise ValueError("max_batch_size and max_queue must be >= 1 and max_batch_delay_s >= 0")
+        if max_batch_size < 1 or max_queue < 1 or max_batch_delay_s < 0 or lanes < 1:
+            raise ValueError("max_batch_size, max_queue and lanes must be >= 1 and max_batch_delay_s >= 0")
         self._predict = predict
         self.max_batch_size = max_batch_size
         self.max_batch_delay_s = max_batch_delay_s
@@ -101,14 +105,17 @@ class MicroBatcher:
         self._task: asyncio.Task[None] | None = None
         self._executor: ThreadPoolExecutor | None = None
         self._closing = False
-        # Held while the model runs, by the batch task's thread or by try_inline's caller.
-        self._infer_lock = threading.Lock()
-        self._inline_running = False
+        # Model runs in flight (batches and inline runs) against ``lanes``; both the task and worker threads
+        # take and give lanes, hence a lock.
+        self.lanes = lanes
+        self._lane_lock = threading.Lock()
+        self._free_lanes = lanes
+        self._in_flight: dict[int, list[_Item]] = {}  # batches sent to the executor, not yet answered, by id
         self._loop: asyncio.AbstractEventLoop | None = None
         self.batches_run = 0
         self.stall_s = stall_s
-        #: ``time.monotonic()`` when the model started on the batch now running (``None``: idle)
-        self._running_since: float | None = None
+        #: ``time.monotonic()`` when the model started on each run now in flight, by run
+        self._running: dict[int, float] = {}
         #: why the background task ended, when it ended other than by close()
         self.failure: BaseException | None = None
 
@@ -117,7 +124,7 @@ class MicroBatcher:
     def start(self) -> None:
         if self._task is None:
             self._loop = asyncio.get_running_loop()
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
+            self._executor = ThreadPoolExecutor(max_workers=self.lanes, thread_name_prefix="inference")
             self._task = self._loop.create_task(self._run(), name="micro-batcher")
             self._task.add_done_callback(self._task_ended)
 
@@ -147,6 +154,10 @@ class MicroBatcher:
             self._task = None
         while self._items:
             self._fail(self._items.popleft(), NotReady("the server is shutting down"))
+        for batch in self._in_flight.values():
+            for it in batch:
+                self._fail(it, NotReady("the server is shutting down"))
+        self._in_flight.clear()
         self._set_depth()
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
@@ -161,7 +172,7 @@ class MicroBatcher:
         """The task runs and no batch has been running for ``stall_s`` (readiness turns false otherwise)."""
         if self._task is None or self._task.done():
             return False
-        since = self._running_since
+        since = min(self._running.values(), default=None)
         return self.stall_s is None or since is None or time.monotonic() - since < self.stall_s
 
     # ------------------------------------------------------------------ callers
@@ -204,24 +215,21 @@ class MicroBatcher:
         """
         if self._closing or self._items or time.monotonic() >= deadline:
             return None
-        if not self._infer_lock.acquire(blocking=False):
+        if not self._take_lane():
             return None
         try:
             if self._items:  # queued meanwhile: they were first
                 return None
-            self._inline_running = True
-            t0 = self._running_since = time.monotonic()
+            t0 = time.monotonic()
             try:
-                out = (predict or self._predict)(x[None])
+                out = self._timed_predict(predict or self._predict, x[None])
             except Exception as exc:
                 log.exception("inference failed on a batch of 1")
                 raise InferenceError(f"inference failed: {type(exc).__name__}") from None
             t1 = time.monotonic()
             self.batches_run += 1
         finally:
-            self._inline_running = False
-            self._running_since = None
-            self._infer_lock.release()
+            self._give_lane()
             if self._loop is not None:
                 # Requests that queued meanwhile may now form a batch.
                 self._loop.call_soon_threadsafe(self._wakeup.set)
@@ -229,13 +237,24 @@ class MicroBatcher:
             self._metrics.batch_size.observe(1)
         return BatchResult(outputs={k: v[0] for k, v in out.items()}, batch_size=1, queue_s=0.0, inference_s=t1 - t0)
 
-    def _locked_predict(self, predict: Predict, x: npt.NDArray[np.float32]) -> Outputs:
-        with self._infer_lock:
-            self._running_since = time.monotonic()
-            try:
-                return predict(x)
-            finally:
-                self._running_since = None
+    def _take_lane(self) -> bool:
+        with self._lane_lock:
+            if self._free_lanes == 0:
+                return False
+            self._free_lanes -= 1
+            return True
+
+    def _give_lane(self) -> None:
+        with self._lane_lock:
+            self._free_lanes += 1
+
+    def _timed_predict(self, predict: Predict, x: npt.NDArray[np.float32]) -> Outputs:
+        key = threading.get_ident()
+        self._running[key] = time.monotonic()
+        try:
+            return predict(x)
+        finally:
+            self._running.pop(key, None)
 
     # ------------------------------------------------------------------ the task
 
@@ -268,8 +287,8 @@ class MicroBatcher:
 
     async def _wait_for_batch(self) -> None:
         """Return when a batch should be sent (see the module docstring)."""
-        while not self._items or self._inline_running:
-            # An inline run holds the model: let requests accumulate behind it instead of forming a batch now.
+        while not self._items or self._free_lanes == 0:
+            # Every lane is running the model: let requests accumulate behind it instead of forming a batch now.
             self._wakeup.clear()
             await self._wakeup.wait()
         until = self._items[0].enqueued + self.max_batch_delay_s
@@ -289,37 +308,60 @@ class MicroBatcher:
         loop = asyncio.get_running_loop()
         while True:
             await self._wait_for_batch()
+            if not self._take_lane():  # an inline run took the last lane meanwhile
+                continue
             batch = self._take()
             if not batch:
+                self._give_lane()
                 continue
             t0 = time.monotonic()
             try:
                 x = np.stack([it.x for it in batch])
-                out = await loop.run_in_executor(self._executor, self._locked_predict, batch[0].predict, x)
-                bad = [k for k, v in out.items() if len(v) != len(batch)]
-                if bad:
-                    raise ValueError(f"outputs {bad} do not have the batch's {len(batch)} rows")
-            except asyncio.CancelledError:
-                for it in batch:
-                    self._fail(it, NotReady("the server is shutting down"))
-                raise
-            except Exception as exc:
-                log.exception("inference failed on a batch of %d", len(batch))
-                err = InferenceError(f"inference failed: {type(exc).__name__}")
-                for it in batch:
-                    self._fail(it, err)
+                job = loop.run_in_executor(self._executor, self._timed_predict, batch[0].predict, x)
+            except Exception as exc:  # stacking failed, or the executor is gone
+                self._give_lane()
+                self._fail_batch(batch, exc)
                 continue
-            t1 = time.monotonic()
-            self.batches_run += 1
-            if self._metrics is not None:
-                self._metrics.batch_size.observe(len(batch))
-            for i, it in enumerate(batch):
-                if not it.future.done():
-                    it.future.set_result(
-                        BatchResult(
-                            outputs={k: v[i] for k, v in out.items()},
-                            batch_size=len(batch),
-                            queue_s=t0 - it.enqueued,
-                            inference_s=t1 - t0,
-                        )
+            # Answered from a callback, so that the task can form the next batch for a free lane meanwhile.
+            self._in_flight[id(batch)] = batch
+            job.add_done_callback(functools.partial(self._deliver, batch, t0))
+
+    def _fail_batch(self, batch: list[_Item], exc: BaseException) -> None:
+        log.error("inference failed on a batch of %d", len(batch), exc_info=exc)
+        err = InferenceError(f"inference failed: {type(exc).__name__}")
+        for it in batch:
+            self._fail(it, err)
+
+    def _deliver(self, batch: list[_Item], t0: float, job: asyncio.Future[Outputs]) -> None:
+        """On the event loop when a batch's model run ends: its lane back, every caller its row or the error."""
+        if self._in_flight.pop(id(batch), None) is None:
+            return  # close() already answered it
+        self._give_lane()
+        self._wakeup.set()
+        if job.cancelled():
+            for it in batch:
+                self._fail(it, NotReady("the server is shutting down"))
+            return
+        exc = job.exception()
+        if exc is None:
+            out = job.result()
+            bad = [k for k, v in out.items() if len(v) != len(batch)]
+            if bad:
+                exc = ValueError(f"outputs {bad} do not have the batch's {len(batch)} rows")
+        if exc is not None:
+            self._fail_batch(batch, exc)
+            return
+        t1 = time.monotonic()
+        self.batches_run += 1
+        if self._metrics is not None:
+            self._metrics.batch_size.observe(len(batch))
+        for i, it in enumerate(batch):
+            if not it.future.done():
+                it.future.set_result(
+                    BatchResult(
+                        outputs={k: v[i] for k, v in out.items()},
+                        batch_size=len(batch),
+                        queue_s=t0 - it.enqueued,
+                        inference_s=t1 - t0,
                     )
+                )

@@ -291,6 +291,7 @@ class Detector:
             metrics=self.metrics,
             upstream=lambda: self._upstream,
             stall_s=settings.inference_stall_s,
+            lanes=settings.inference_lanes,
         )
         self._ready = asyncio.Event()
         self.warmup_error: BaseException | None = None
@@ -431,9 +432,9 @@ class Detector:
         tensor, box = preprocess(rgb_a, depth_a, rt.spec)
         t2 = time.perf_counter()
         prep = _Prepared(tensor, box, depth_a, t1 - t0, t2 - t1, started=t0)
-        # Alone in the pipeline (no other request decoding, none queued): nothing to batch with, so
-        # run the model here rather than hand over to the batcher's thread and back.
-        if self._upstream <= 1:
+        # No more requests in the pipeline than lanes (and none queued: try_inline checks): nothing to batch
+        # with, so run the model here rather than hand over to the batcher's thread and back.
+        if self._upstream <= self.batcher.lanes:
             prep.result = self.batcher.try_inline(tensor, deadline, rt.predict)
         prep.finished = time.perf_counter()
         return prep

@@ -61,7 +61,7 @@ class OnnxRuntime:
         self.spec: PreprocessSpec = self.card.spec()
 
         opts = ort.SessionOptions()
-        opts.intra_op_num_threads = settings.cpu_threads(settings.intra_op_threads)
+        opts.intra_op_num_threads = settings.intra_op()
         # One batch runs at a time (the batcher's rule), so inter-op threads would only contend.
         opts.inter_op_num_threads = 1
         # Spinning threads burn the cores that decoding and preprocessing need between batches.

@@ -44,7 +44,14 @@ class Settings(BaseSettings):
     )
     retry_after_s: int = Field(default=1, ge=0, description="Retry-After sent with 503")
 
-    intra_op_threads: int = Field(default=0, ge=0, description="onnxruntime intra-op threads; 0 = the machine's cores")
+    inference_lanes: int = Field(
+        default=1,
+        ge=1,
+        description="model runs (batches) in flight at once, each in its own thread with intra_op_threads threads",
+    )
+    intra_op_threads: int = Field(
+        default=0, ge=0, description="onnxruntime intra-op threads per run; 0 = the machine's cores / inference_lanes"
+    )
     intra_op_spinning: bool = Field(
         default=False, description="let onnxruntime threads spin between ops (steals CPU from decoding when off-peak)"
     )
@@ -108,6 +115,12 @@ class Settings(BaseSettings):
             if not (key.isascii() and key.isprintable() and " " not in key):
                 raise ValueError("api_key must be printable ASCII without spaces")
         return self
+
+    def intra_op(self) -> int:
+        """onnxruntime threads per model run: ``intra_op_threads``, or the cores shared by the lanes."""
+        if self.intra_op_threads > 0:
+            return self.intra_op_threads
+        return max(1, self.cpu_threads(0) // self.inference_lanes)
 
     def cpu_threads(self, value: int) -> int:
         """``0`` -> the cores this process may use."""

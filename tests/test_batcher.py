@@ -277,6 +277,45 @@ def test_inline_fast_path_only_when_idle_and_requests_accumulate_behind_it() -> 
     asyncio.run(main())
 
 
+def test_two_lanes_run_two_batches_at_once_and_never_three() -> None:
+    async def main() -> None:
+        inside: list[int] = []
+        most = [0]
+        both = threading.Barrier(2, timeout=10)
+        release = threading.Event()
+
+        def model(x: np.ndarray) -> dict[str, np.ndarray]:
+            inside.append(1)
+            most[0] = max(most[0], len(inside))
+            if len(model_calls) < 2:
+                model_calls.append(1)
+                both.wait()  # only returns if the first two batches are in the model together
+                release.wait(10)
+            inside.pop()
+            return {"grasp": x[:, 0, 0, :2].copy() * 10}
+
+        model_calls: list[int] = []
+        b = MicroBatcher(model, max_batch_size=2, max_batch_delay_s=0.0, max_queue=16, lanes=2)
+        b.start()
+        loop = asyncio.get_running_loop()
+        first = [asyncio.ensure_future(b.submit(sample(v), far())) for v in (0, 1)]
+        await until(lambda: len(inside) == 1, "the first batch in the model")
+        # A lane is still free, so the batcher sends the next batch while the first one runs.
+        second = [asyncio.ensure_future(b.submit(sample(v), far())) for v in (2, 3)]
+        await until(lambda: len(inside) == 2, "two batches in the model at once")
+        # Both lanes busy: the fast path declines and new requests queue.
+        assert await loop.run_in_executor(None, b.try_inline, sample(9), far()) is None
+        third = [asyncio.ensure_future(b.submit(sample(v), far())) for v in (4, 5)]
+        await until(lambda: b.depth == 2, "two queued behind the lanes")
+        release.set()
+        res = await asyncio.gather(*first, *second, *third)
+        assert [r.outputs["grasp"][0] for r in res] == [0.0, 10.0, 20.0, 30.0, 40.0, 50.0]
+        assert most[0] == 2
+        await b.close()
+
+    asyncio.run(main())
+
+
 # --------------------------------------------------------------------------- it cannot hang
 
 

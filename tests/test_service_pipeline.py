@@ -115,3 +115,13 @@ def test_corrupted_images_are_bad_input_never_a_crash() -> None:
                 # TooLarge is a BadInput too; any other exception fails the test.
                 with contextlib.suppress(BadInput):
                     decode_images(*args)
+
+
+def test_lanes_share_the_cores_between_their_sessions(tmp_path: Path) -> None:
+    path = make_model(tmp_path, "multigrasp", LABELS)
+    cores = Settings().cpu_threads(0)
+    one, two = Settings(), Settings(inference_lanes=2)
+    assert one.intra_op() == cores and two.intra_op() == max(1, cores // 2)
+    assert Settings(inference_lanes=2, intra_op_threads=3).intra_op() == 3  # an explicit count wins
+    rt = OnnxRuntime(path, two)
+    assert rt.session.get_session_options().intra_op_num_threads == two.intra_op()
