@@ -330,7 +330,7 @@ def main() -> int:
     print(f"cpus: {os.cpu_count()}, load average before: {os.getloadavg()[0]:.2f}; server env {env or 'defaults'}")
     sys.stdout.flush()
 
-    x1 = prepare(p.rgb, p.depth, card)[0]
+    x1 = prepare(p.rgb, p.depth, card)[0]  # a real frame: some kernels' speed depends on the values
     xs = {b: np.ascontiguousarray(np.broadcast_to(x1, (b, *x1.shape))) for b in BATCHES}
 
     def bare(rgb_in: Any, depth_in: Any) -> Callable[[], object]:
@@ -342,15 +342,48 @@ def main() -> int:
 
         return run
 
-    def model_round(per_batch: dict[int, list[float]], runs: int = 24) -> None:
-        for b in BATCHES:
-            x = xs[b]
-            per_batch[b] += samples_ms(lambda: rt.predict(x), max(2, runs // b), warmup=1)  # noqa: B023
+    # The model alone in three set-ups: one run at a time on 1 thread and on every core, and one
+    # single-threaded run per core side by side (what GRASP_INFERENCE_LANES does). Its batch-1 time and
+    # best images/s are the best of them, whatever the servers are set to.
+    cores = Settings().cpu_threads(0)
+    rts = {1: OnnxRuntime(model, Settings(intra_op_threads=1)), cores: OnnxRuntime(model, Settings())}
+    setups = {"1 thread": (1, 1), f"{cores} threads": (cores, 1), f"{cores} x 1 thread": (1, cores)}
+
+    def model_rate(setup: str, b: int, runs: int) -> tuple[float, float]:
+        """(ms per batch, images/s) of ``runs`` batches of ``b`` per side-by-side run."""
+        threads, side = setups[setup]
+        run = rts[threads].predict
+        x = xs[b]
+        run(x)
+        if side == 1:
+            t = statistics.median(samples_ms(lambda: run(x), runs, warmup=0))
+            return t, b * 1000 / t
+        go = threading.Barrier(side + 1)
+        per: list[float] = []
+
+        def loop() -> None:
+            go.wait()
+            per.extend(samples_ms(lambda: run(x), runs, warmup=0))
+
+        workers = [threading.Thread(target=loop) for _ in range(side)]
+        for w in workers:
+            w.start()
+        go.wait()
+        t0 = time.perf_counter()
+        for w in workers:
+            w.join()
+        wall = time.perf_counter() - t0
+        return statistics.median(per), side * runs * b / wall
+
+    def model_round(curve: dict[tuple[str, int], list[tuple[float, float]]], runs: int = 24) -> None:
+        for setup in setups:
+            for b in BATCHES:
+                curve.setdefault((setup, b), []).append(model_rate(setup, b, max(2, runs // b)))
 
     servers = {"on": Served(model, env), "off": Served(model, {**env, "GRASP_MAX_BATCH_SIZE": "1"})}
     try:
         # ---------------------------------------------------------------- 1 + 2: model curve, latency
-        curve: dict[int, list[float]] = {b: [] for b in BATCHES}
+        curve: dict[tuple[str, int], list[tuple[float, float]]] = {}
         lat: dict[str, list[float]] = {k: [] for k in ("bare-bytes", "bare-raw", *TRANSPORTS)}
         stage_d: dict[str, dict[Any, float]] = {k: {} for k in TRANSPORTS}
         n = max(1, args.requests // args.rounds)
@@ -371,14 +404,27 @@ def main() -> int:
                     stage_d[k][key] = stage_d[k].get(key, 0.0) + v
         for _, close in made.values():
             close()
-        ms = {b: statistics.median(v) for b, v in curve.items()}
-        ips = {b: b * 1000 / ms[b] for b in BATCHES}
-        best_b = max(ips, key=lambda b: ips[b])
-        result["model_curve"] = {str(b): {"ms": ms[b], "img_s": ips[b]} for b in BATCHES}
-        print(f"\n1. model alone (OnnxRuntime, the server's session settings), median of {args.rounds} rounds:")
+        ms_of = {k: statistics.median(m for m, _ in v) for k, v in curve.items()}
+        ips_of = {k: statistics.median(r for _, r in v) for k, v in curve.items()}
+        b1_setup = min(setups, key=lambda st: ms_of[(st, 1)])
+        best_setup, best_b = max(ips_of, key=lambda k: ips_of[k])
+        model_b1_ms, model_best = ms_of[(b1_setup, 1)], ips_of[(best_setup, best_b)]
+        result["model_curve"] = {f"{st} b{b}": {"ms": ms_of[(st, b)], "img_s": ips_of[(st, b)]} for st, b in curve}
+        print(f"\n1. the model alone (onnxruntime through OnnxRuntime), median of {args.rounds} rounds:")
+        print("   batch" + "".join(f"{st:>26s}" for st in setups))
         for b in BATCHES:
-            print(f"   batch {b:2d}: {ms[b]:7.2f} ms  {ips[b]:6.1f} img/s  ({ips[b] / ips[1]:.2f}x batch 1)")
-        print(f"   batch-1 time {ms[1]:.2f} ms; best {ips[best_b]:.1f} img/s at batch {best_b}")
+            cells = "".join(f"{ms_of[(st, b)]:8.2f} ms {ips_of[(st, b)]:6.1f} img/s" for st in setups)
+            print(f"   {b:5d}{cells}")
+        gains = {st: max(ips_of[(st, b)] for b in BATCHES) / ips_of[(st, 1)] for st in setups}
+        print(
+            f"   batch-1 time {model_b1_ms:.2f} ms ({b1_setup}); best {model_best:.1f} img/s ({best_setup}, batch "
+            f"{best_b}); best batch against batch 1: " + ", ".join(f"{st} {g:.2f}x" for st, g in gains.items())
+        )
+        result["model"].update(
+            {"b1_ms": model_b1_ms, "b1_setup": b1_setup, "best_img_s": model_best, "best": [best_setup, best_b]}
+        )
+        ms = {1: model_b1_ms}
+        ips = {b: ips_of[(f"{cores} threads", b)] for b in BATCHES}
 
         if "latency" not in skip:
             med = {k: statistics.median(v) for k, v in lat.items() if v}
@@ -434,21 +480,20 @@ def main() -> int:
         # ---------------------------------------------------------------- 3: streams
         if "streams" not in skip:
             fps: list[float] = []
-            model_best: list[float] = []
+            best_rates: list[float] = []
             errs = 0
             seg = args.duration / args.rounds
             for _ in range(args.rounds):
-                best_ms = samples_ms(lambda: rt.predict(xs[best_b]), max(3, 48 // best_b), warmup=1)
-                model_best.append(best_b * 1000 / statistics.median(best_ms))
+                best_rates.append(model_rate(best_setup, best_b, max(3, 48 // best_b))[1])
                 f, e = closed_loop(callers("grpc-stream", on, p), args.streams, seg)
                 fps.append(f)
                 errs += e
-            f_mean, m_mean = statistics.fmean(fps), statistics.fmean(model_best)
+            f_mean, m_mean = statistics.fmean(fps), statistics.fmean(best_rates)
             print(f"\n3. {args.streams} raw StreamDetect streams, one frame in flight each, {args.duration:.0f} s:")
-            per = ", ".join(f"{a:.0f}/{b:.0f}" for a, b in zip(fps, model_best, strict=True))
+            per = ", ".join(f"{a:.0f}/{b:.0f}" for a, b in zip(fps, best_rates, strict=True))
             print(
-                f"   {f_mean:.1f} frames/s = {f_mean / m_mean:.2f}x the model's best ({m_mean:.1f} img/s at batch "
-                f"{best_b}, measured between the rounds; target >= 0.7x); errors {errs}; rounds fps/model {per}"
+                f"   {f_mean:.1f} frames/s = {f_mean / m_mean:.2f}x the model's best ({m_mean:.1f} img/s, {best_setup}"
+                f" batch {best_b}, measured between the rounds; target >= 0.7x); errors {errs}; rounds fps/model {per}"
             )
             result["streams"] = {
                 "streams": args.streams,
@@ -457,7 +502,7 @@ def main() -> int:
                 "model_best_batch": best_b,
                 "ratio": f_mean / m_mean,
                 "errors": errs,
-                "rounds": list(zip(fps, model_best, strict=True)),
+                "rounds": list(zip(fps, best_rates, strict=True)),
             }
             sys.stdout.flush()
 
@@ -474,7 +519,8 @@ def main() -> int:
                         got.setdefault((kind, mode), []).append(rps)
                         errors[(kind, mode)] = errors.get((kind, mode), 0) + e
             nb, mean_b, buckets = batch_counts(delta(on.samples(), before))
-            model_gain = ips[best_b] / ips[1]
+            gain_b = max(BATCHES, key=lambda b: ips[b])
+            model_gain = ips[gain_b] / ips[1]
             print(
                 f"\n4. batching at {args.clients} clients, {args.duration:.0f} s per mode "
                 f"({args.rounds} alternating rounds):"
@@ -492,7 +538,8 @@ def main() -> int:
                 )
                 result["batching"][kind] = {"on": r_on, "off": r_off, "ratio": r_on / max(r_off, 1e-9), "rounds": per}
             print(
-                f"   the model's own gain: {model_gain:.2f}x (batch {best_b} against batch 1); target for HTTP >= 1.5x"
+                f"   the model's own gain, one run at a time on {cores} threads: {model_gain:.2f}x (batch {gain_b} "
+                "against batch 1); target for HTTP >= 1.5x"
             )
             sizes = []
             prev = 0.0
