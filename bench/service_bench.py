@@ -10,7 +10,7 @@ alternating rounds, so that other load on this shared machine weighs on both sid
 1. **model**: the model alone in onnxruntime (the server's own session settings, ``OnnxRuntime``), batch
    1 to 16: ms per batch and images/s; its batch-1 time and its best images/s.
 2. **latency at concurrency 1**, each transport against the same work done in-process (the *bare
-   pipeline*: ``decode_images`` + ``prepare`` + ``predict`` + ``rank`` on the same bytes or arrays): HTTP
+   pipeline*: ``decode_stored`` + ``prepare`` + ``predict`` + ``rank`` on the same bytes or arrays): HTTP
    multipart, HTTP JSON (base64), gRPC ``Detect`` raw pixels and encoded files, one gRPC ``StreamDetect``
    stream of raw frames (one frame in flight, so its latency is per frame). For each, the server's own
    breakdown, mean ms per request from its ``grasp_stage_duration_seconds`` (the stages of ``timing_ms``
@@ -58,7 +58,7 @@ sys.path.insert(0, str(REPO))
 
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
-from service.pipeline import decode_images, prepare, rank  # noqa: E402
+from service.pipeline import decode_images, decode_stored, prepare, rank  # noqa: E402
 from service.runtime import OnnxRuntime  # noqa: E402
 from service.settings import DEFAULT_MODEL, Settings  # noqa: E402
 from tests.launcher import ServeProcess  # noqa: E402
@@ -335,7 +335,7 @@ def main() -> int:
 
     def bare(rgb_in: Any, depth_in: Any) -> Callable[[], object]:
         def run() -> object:
-            r, d = decode_images(rgb_in, depth_in)
+            r, d = decode_stored(rgb_in, depth_in)  # what the server runs (depth converted where used)
             x, box = prepare(r, d, card)
             out = rt.predict(x[None])
             return rank({k: v[0] for k, v in out.items()}, box, card, 5)

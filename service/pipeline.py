@@ -43,11 +43,12 @@ from service.preprocess import (
     CropBox,
     ImageDecodeError,
     ImageTooLargeError,
-    as_depth,
+    StoredDepth,
     as_rgb,
-    decode_depth,
     decode_rgb,
+    decode_stored_depth,
     preprocess,
+    stored_depth,
 )
 from service.runtime import ModelLoadError, OnnxRuntime, Outputs, Runtime
 from service.settings import Settings
@@ -132,28 +133,37 @@ def decode_images(
     ``depth=None`` (none sent) gives an all-zero depth of the RGB's size: preprocessing turns it into
     an empty depth channel. A depth that was sent must hold at least one valid pixel.
     """
+    rgb_a, depth_s = decode_stored(rgb, depth, depth_scale, max_pixels)
+    return rgb_a, depth_s.metres() if isinstance(depth_s, StoredDepth) else depth_s
+
+
+def decode_stored(
+    rgb: ImageIn, depth: ImageIn | None, depth_scale: float | None = None, max_pixels: int = 4096 * 4096
+) -> tuple[U8, StoredDepth | F32]:
+    """As :func:`decode_images`, but a depth that was sent stays as stored (:class:`StoredDepth`): :func:`prepare`
+    converts only the pixels the network sees, with the same result."""
     try:
         rgb_a = decode_rgb(rgb, max_pixels) if isinstance(rgb, bytes) else as_rgb(rgb, max_pixels)
         if depth is None:
             return rgb_a, np.zeros(rgb_a.shape[:2], np.float32)
         if isinstance(depth, bytes):
-            depth_a = decode_depth(depth, depth_scale, max_pixels)
+            depth_s = decode_stored_depth(depth, depth_scale, max_pixels)
         else:
-            depth_a = as_depth(depth, depth_scale, max_pixels)
+            depth_s = stored_depth(depth, depth_scale, max_pixels)
     except ImageTooLargeError as exc:
         raise TooLarge(str(exc)) from None
     except ImageDecodeError as exc:
         raise BadInput(str(exc)) from None
     except cv2.error:  # a codec that throws instead of returning None on corrupt data
         raise BadInput("rgb or depth: corrupt image data") from None
-    if rgb_a.shape[:2] != depth_a.shape[:2]:
-        raise BadInput(f"rgb is {rgb_a.shape[1]}x{rgb_a.shape[0]} but depth is {depth_a.shape[1]}x{depth_a.shape[0]}")
-    if not depth_a.any():
+    if rgb_a.shape[:2] != depth_s.shape[:2]:
+        raise BadInput(f"rgb is {rgb_a.shape[1]}x{rgb_a.shape[0]} but depth is {depth_s.shape[1]}x{depth_s.shape[0]}")
+    if not depth_s.any_valid():
         raise BadInput("depth has no valid pixel (all zero, negative or NaN)")
-    return rgb_a, depth_a
+    return rgb_a, depth_s
 
 
-def prepare(rgb: U8, depth: F32, card: ModelCard) -> tuple[F32, CropBox]:
+def prepare(rgb: U8, depth: F32 | StoredDepth, card: ModelCard) -> tuple[F32, CropBox]:
     """Decoded RGB-D -> ``(C, S, S)`` float32 network input and its crop (the card's preprocessing)."""
     return preprocess(rgb, depth, card.spec())
 
@@ -249,7 +259,7 @@ def detection_json(det: Detection, card: ModelCard) -> dict[str, Any]:
 class _Prepared:
     tensor: F32
     box: CropBox
-    depth: F32
+    depth: StoredDepth | F32
     decode_s: float
     preprocess_s: float
     started: float  # perf_counter() when the pool thread took it up, and when it handed it back
@@ -427,7 +437,7 @@ class Detector:
             # Waited too long for a decode thread: decoding now would only spend CPU that fresh requests need.
             raise DeadlineExceeded("the request deadline passed before decoding")
         t0 = time.perf_counter()
-        rgb_a, depth_a = decode_images(rgb, depth, opts.depth_scale, self.settings.max_image_pixels)
+        rgb_a, depth_a = decode_stored(rgb, depth, opts.depth_scale, self.settings.max_image_pixels)
         t1 = time.perf_counter()
         tensor, box = preprocess(rgb_a, depth_a, rt.spec)
         t2 = time.perf_counter()
@@ -480,7 +490,12 @@ class Detector:
         poses: list[Pose | None] | None = None
         if opts.camera is not None:
             # Without depth there is nothing to back-project: every pose is null, not a guess.
-            poses = grasp_poses(params, prep.depth, opts.camera, opts.frame_id) if depth_used else [None] * len(params)
+            if depth_used:
+                d = prep.depth
+                metres = d.metres() if isinstance(d, StoredDepth) else d
+                poses = grasp_poses(params, metres, opts.camera, opts.frame_id)
+            else:
+                poses = [None] * len(params)
         t_end = time.perf_counter()
         timing_s = {
             "decode": prep.decode_s,

@@ -336,6 +336,13 @@ def decode_depth(data: bytes, depth_scale: float | None = None, max_pixels: int 
     metres per unit), float32 TIFF (metres), ``.npy`` (uint16 like PNG, float
     like TIFF). ``depth_scale`` multiplies the stored values in every format.
     """
+    return decode_stored_depth(data, depth_scale, max_pixels).metres()
+
+
+def decode_stored_depth(
+    data: bytes, depth_scale: float | None = None, max_pixels: int = DEFAULT_MAX_PIXELS
+) -> StoredDepth:
+    """As :func:`decode_depth`, but the pixels stay as stored until they are used (see :class:`StoredDepth`)."""
     if not data:
         raise ImageDecodeError("depth: empty image")
     if _check_header(data, max_pixels, "depth", DEPTH_FORMATS) == "NPY":
@@ -345,7 +352,7 @@ def decode_depth(data: bytes, depth_scale: float | None = None, max_pixels: int 
         if decoded is None or decoded.size == 0:
             raise ImageDecodeError("depth: not a decodable 16-bit PNG, float32 TIFF or .npy")
         arr = np.asarray(decoded)
-    return as_depth(arr, depth_scale=depth_scale, max_pixels=max_pixels)
+    return stored_depth(arr, depth_scale=depth_scale, max_pixels=max_pixels)
 
 
 def _load_npy(data: bytes, max_pixels: int) -> npt.NDArray[Any]:
@@ -378,6 +385,47 @@ def as_depth(arr: npt.NDArray[Any], depth_scale: float | None = None, max_pixels
     uint16 is millimetres (``depth_scale`` default 0.001); floats are metres
     (default 1.0). A trailing channel axis of 1 is dropped.
     """
+    return stored_depth(arr, depth_scale, max_pixels).metres()
+
+
+@dataclass(frozen=True)
+class StoredDepth:
+    """A validated depth image as stored (``(H, W)`` uint16 or float) and the metres one stored unit is.
+
+    Conversion to metres is per pixel, and cropping and nearest-neighbour resizing only pick pixels, so
+    converting just the pixels that are used (the network's crop, a pose's window) gives exactly what
+    converting the whole image first would: a 640 x 480 frame feeds 224 x 224 of them to the network.
+    """
+
+    values: npt.NDArray[Any]
+    scale: float
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(self.values.shape)
+
+    def metres(self, values: npt.NDArray[Any] | None = None) -> F32:
+        """``values`` (default: all of them) in float32 metres, invalid pixels 0: :func:`as_depth`'s output."""
+        v = self.values if values is None else values
+        # Values past float32's range become inf and then 0 (invalid) in clean_depth: no warning needed for that.
+        with np.errstate(over="ignore", invalid="ignore"):
+            d = v.astype(np.float32) * np.float32(self.scale)
+        return clean_depth(d)
+
+    def any_valid(self) -> bool:
+        """``self.metres().any()``, without converting the image where the stored values tell."""
+        v, s = self.values, np.float32(self.scale)
+        if v.dtype == np.uint16 and np.float32(1.0) * s > 0 and np.float32(65535.0) * s < np.inf:
+            return bool(v.any())  # every unit from 1 to 65535 is then a positive finite float32 depth
+        if v.dtype == np.float32 and self.scale == 1.0:
+            return bool(((v > 0) & (v < np.inf)).any())
+        return bool(self.metres().any())
+
+
+def stored_depth(
+    arr: npt.NDArray[Any], depth_scale: float | None = None, max_pixels: int = DEFAULT_MAX_PIXELS
+) -> StoredDepth:
+    """:func:`as_depth`'s checks, without the conversion (see :class:`StoredDepth`)."""
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[..., 0]
     if arr.ndim != 2:
@@ -394,10 +442,7 @@ def as_depth(arr: npt.NDArray[Any], depth_scale: float | None = None, max_pixels
         raise ImageDecodeError(f"depth: expected uint16 (mm) or float32 (m), got {arr.dtype}")
     if not np.isfinite(scale) or scale <= 0:
         raise ImageDecodeError(f"depth: depth_scale must be a positive number, got {depth_scale}")
-    # Values past float32's range become inf and then 0 (invalid) in clean_depth: no warning needed for that.
-    with np.errstate(over="ignore", invalid="ignore"):
-        d = arr.astype(np.float32) * np.float32(scale)
-    return clean_depth(d)
+    return StoredDepth(arr, float(scale))
 
 
 def clean_depth(depth: npt.NDArray[Any]) -> F32:
@@ -473,17 +518,20 @@ def depth_to_u8(depth: npt.NDArray[np.float32], percentiles: tuple[float, float]
     return out
 
 
-def crop_resize(rgb: U8, depth: F32, box: CropBox, spec: PreprocessSpec) -> U8:
-    """Crop first, then resize and combine: ``(H, W, 3)`` uint8 + ``(H, W)`` metres -> ``(S, S, C)`` uint8."""
+def crop_resize(rgb: U8, depth: F32 | StoredDepth, box: CropBox, spec: PreprocessSpec) -> U8:
+    """Crop first, then resize and combine: ``(H, W, 3)`` uint8 + ``(H, W)`` metres -> ``(S, S, C)`` uint8.
+
+    ``depth`` may stay as stored (:class:`StoredDepth`): only the pixels the network sees are converted.
+    """
     if rgb.shape[:2] != depth.shape[:2]:
         raise ImageDecodeError(f"rgb is {rgb.shape[1]}x{rgb.shape[0]} but depth is {depth.shape[1]}x{depth.shape[0]}")
     sl = (slice(box.y0, box.y0 + box.side), slice(box.x0, box.x0 + box.side))
     size = (spec.input_size, spec.input_size)
     rgb_c: U8 = np.asarray(cv2.resize(rgb[sl], size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
     # Nearest keeps holes as holes instead of blending them into the surface.
-    depth_c: F32 = np.asarray(
-        cv2.resize(np.ascontiguousarray(depth[sl]), size, interpolation=cv2.INTER_NEAREST), dtype=np.float32
-    )
+    raw = depth.values if isinstance(depth, StoredDepth) else depth
+    picked = cv2.resize(np.ascontiguousarray(raw[sl]), size, interpolation=cv2.INTER_NEAREST)
+    depth_c: F32 = depth.metres(picked) if isinstance(depth, StoredDepth) else np.asarray(picked, dtype=np.float32)
     d8 = depth_to_u8(depth_c, spec.depth_percentiles)
     if spec.layout == "rgd":
         out = rgb_c.copy()
@@ -514,7 +562,7 @@ def normalize(images: U8, spec: PreprocessSpec) -> F32:
     return out
 
 
-def preprocess(rgb: U8, depth: F32, spec: PreprocessSpec) -> tuple[F32, CropBox]:
+def preprocess(rgb: U8, depth: F32 | StoredDepth, spec: PreprocessSpec) -> tuple[F32, CropBox]:
     """Decoded RGB-D -> network input ``(C, S, S)`` float32 and the crop that maps results back."""
     box = center_crop_box(rgb.shape[0], rgb.shape[1], spec)
     return normalize(crop_resize(rgb, depth, box, spec), spec), box

@@ -295,3 +295,47 @@ def test_spec_round_trips_through_dict_and_validates() -> None:
         pp.PreprocessSpec(layout="bgr")
     with pytest.raises(ValueError, match="needs 4"):
         pp.PreprocessSpec(layout="rgbd")
+
+
+# --------------------------------------------------------------------------- depth converted where it is used
+
+
+def test_stored_depth_preprocesses_exactly_as_converted_depth_on_real_frames(cornell_root: Path) -> None:
+    rgd, rgbd = SPEC, pp.PreprocessSpec.for_layout("rgbd")
+    for tiff in sorted((cornell_root / "01").glob("pcd*d.tiff"))[:12]:
+        rgb = pp.decode_rgb(tiff.with_name(tiff.name.replace("d.tiff", "r.png")).read_bytes())
+        data = tiff.read_bytes()
+        stored, metres = pp.decode_stored_depth(data), pp.decode_depth(data)
+        assert np.array_equal(stored.metres(), metres) and stored.values.dtype == np.float32
+        # the same frame as 16-bit millimetres (how many cameras send it), with the default and another scale
+        mm = np.clip(np.nan_to_num(stored.values) * 1000, 0, 65535).astype(np.uint16)
+        for spec in (rgd, rgbd):
+            for s in (stored, pp.stored_depth(mm), pp.stored_depth(mm, depth_scale=0.0005)):
+                a, box_a = pp.preprocess(rgb, s, spec)
+                b, box_b = pp.preprocess(rgb, s.metres(), spec)
+                assert box_a == box_b and np.array_equal(a, b)
+
+
+@given(
+    st.sampled_from([np.uint16, np.float32, np.float64]),
+    st.sampled_from([None, 1e-3, 1.0, 1e-44, 1e30, 7.5]),
+    st.integers(0, 2**32 - 1),
+)
+def test_stored_depth_is_as_depth_pixel_for_pixel(dtype: type, scale: float | None, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(1, 40)), int(rng.integers(1, 40))
+    if dtype is np.uint16:
+        arr = rng.integers(0, 65536, (h, w)).astype(np.uint16) * (rng.random((h, w)) < 0.7)
+    else:
+        with np.errstate(over="ignore"):  # float32 past its range: inf, which the conversion must treat as invalid
+            arr = (rng.normal(1.0, 2.0, (h, w)) * 10.0 ** rng.integers(-40, 40, (h, w))).astype(dtype)
+        arr[rng.random((h, w)) < 0.1] = np.nan
+        arr[rng.random((h, w)) < 0.05] = np.inf
+    arr = arr.astype(dtype) if rng.random() < 0.8 else np.zeros((h, w), dtype)
+    s = pp.stored_depth(arr, scale)
+    full = pp.as_depth(arr, scale)
+    assert np.array_equal(s.metres(), full)
+    assert s.any_valid() == bool(full.any())
+    spec = pp.PreprocessSpec(input_size=16)
+    rgb = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
+    assert np.array_equal(pp.preprocess(rgb, s, spec)[0], pp.preprocess(rgb, full, spec)[0])
