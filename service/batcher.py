@@ -207,22 +207,31 @@ class MicroBatcher:
             raise DeadlineExceeded("the request deadline passed while it was queued") from None
 
     def try_inline(
-        self, x: npt.NDArray[np.float32], deadline: float, predict: Predict | None = None
+        self,
+        x: npt.NDArray[np.float32],
+        deadline: float,
+        predict: Predict | None = None,
+        predict_alone: Predict | None = None,
     ) -> BatchResult | None:
-        """From a worker thread: run ``x`` as a batch of one right now if the batcher is idle, else ``None``.
+        """From a worker thread: run ``x`` as a batch of one right now if a lane is free and nothing queued, else
+        ``None``. ``predict_alone`` (same model) runs it when every lane was free: it may use all the cores.
 
         Raises :class:`InferenceError` if the model fails on it.
         """
         if self._closing or self._items or time.monotonic() >= deadline:
             return None
-        if not self._take_lane():
-            return None
+        with self._lane_lock:
+            if self._free_lanes == 0:
+                return None
+            alone = self._free_lanes == self.lanes
+            self._free_lanes -= 1
         try:
             if self._items:  # queued meanwhile: they were first
                 return None
+            run = (predict_alone if alone else None) or predict or self._predict
             t0 = time.monotonic()
             try:
-                out = self._timed_predict(predict or self._predict, x[None])
+                out = self._timed_predict(run, x[None])
             except Exception as exc:
                 log.exception("inference failed on a batch of 1")
                 raise InferenceError(f"inference failed: {type(exc).__name__}") from None

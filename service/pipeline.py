@@ -340,6 +340,8 @@ class Detector:
                 for n in sorted({1, self.settings.max_batch_size}):
                     x = np.zeros((n, s.channels, s.input_size, s.input_size), np.float32)
                     await loop.run_in_executor(None, new.predict, x)
+                if (alone := getattr(new, "predict_alone", None)) is not None:
+                    await loop.run_in_executor(None, alone, np.zeros((1, *x.shape[1:]), np.float32))
             except ModelLoadError as exc:
                 log.error("reload failed, still serving %s %s: %s", self.card.name, self.card.version, exc)
                 raise ReloadFailed(f"reload failed, still serving the previous model: {exc}") from None
@@ -376,6 +378,8 @@ class Detector:
             for n in sizes:
                 x = np.zeros((n, s.channels, s.input_size, s.input_size), np.float32)
                 await loop.run_in_executor(self._pool, self.runtime.predict, x)
+            if (alone := getattr(self.runtime, "predict_alone", None)) is not None:
+                await loop.run_in_executor(self._pool, alone, np.zeros((1, *x.shape[1:]), np.float32))
         except Exception as exc:
             # Readiness stays false; without this line nothing would say why.
             self.warmup_error = exc
@@ -445,7 +449,7 @@ class Detector:
         # No more requests in the pipeline than lanes (and none queued: try_inline checks): nothing to batch
         # with, so run the model here rather than hand over to the batcher's thread and back.
         if self._upstream <= self.batcher.lanes:
-            prep.result = self.batcher.try_inline(tensor, deadline, rt.predict)
+            prep.result = self.batcher.try_inline(tensor, deadline, rt.predict, getattr(rt, "predict_alone", None))
         prep.finished = time.perf_counter()
         return prep
 

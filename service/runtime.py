@@ -60,9 +60,29 @@ class OnnxRuntime:
         self.path = path
         self.spec: PreprocessSpec = self.card.spec()
 
+        threads = settings.intra_op()
+        self.session = self._session(path, settings, threads)
+        # With several lanes each run gets a share of the cores; a request that is alone gets a session on all
+        # of them (MicroBatcher.try_inline), so that lanes cost no latency at low load.
+        cores = settings.cpu_threads(0)
+        self._alone = (
+            self._session(path, settings, cores)
+            if settings.inference_lanes > 1 and settings.intra_op_threads == 0 and cores > threads
+            else None
+        )
+        self._check_io()
+        self._outputs = {"grasp": self.card.onnx.grasp_output}
+        if self.card.onnx.class_output:
+            self._outputs["class_logits"] = self.card.onnx.class_output
+        self._names = list(self._outputs.values())
+        self._self_test()
+
+    @staticmethod
+    def _session(path: Path, settings: Settings, threads: int) -> ort.InferenceSession:
         opts = ort.SessionOptions()
-        opts.intra_op_num_threads = settings.intra_op()
-        # One batch runs at a time (the batcher's rule), so inter-op threads would only contend.
+        opts.intra_op_num_threads = threads
+        # Runs in flight are bounded by the batcher's lanes, each with its own threads: inter-op threads would
+        # only contend.
         opts.inter_op_num_threads = 1
         # Spinning threads burn the cores that decoding and preprocessing need between batches.
         opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if settings.intra_op_spinning else "0")
@@ -70,16 +90,10 @@ class OnnxRuntime:
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.log_severity_level = 3
         try:
-            self.session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+            return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own Fail/InvalidProtobuf/... types
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ModelLoadError(f"model file {path} could not be loaded by onnxruntime: {first}") from None
-        self._check_io()
-        self._outputs = {"grasp": self.card.onnx.grasp_output}
-        if self.card.onnx.class_output:
-            self._outputs["class_logits"] = self.card.onnx.class_output
-        self._names = list(self._outputs.values())
-        self._self_test()
 
     def _check_io(self) -> None:
         inputs = {i.name: i for i in self.session.get_inputs()}
@@ -119,7 +133,14 @@ class OnnxRuntime:
 
     def predict(self, batch: npt.NDArray[np.float32]) -> Outputs:
         """``(N, C, S, S)`` float32 -> outputs by role (see module docstring)."""
-        res = self.session.run(self._names, {self.card.onnx.input: batch})
+        return self._run(self.session, batch)
+
+    def predict_alone(self, batch: npt.NDArray[np.float32]) -> Outputs:
+        """As :meth:`predict`, for a run with no other in flight: on every core when lanes share them."""
+        return self._run(self._alone or self.session, batch)
+
+    def _run(self, session: ort.InferenceSession, batch: npt.NDArray[np.float32]) -> Outputs:
+        res = session.run(self._names, {self.card.onnx.input: batch})
         return {role: np.asarray(arr) for role, arr in zip(self._outputs, res, strict=True)}
 
     def warmup(self, batch_sizes: tuple[int, ...] = (1,)) -> None:
@@ -127,4 +148,6 @@ class OnnxRuntime:
         s = self.spec
         for n in batch_sizes:
             self.predict(np.zeros((n, s.channels, s.input_size, s.input_size), np.float32))
+        if self._alone is not None:
+            self.predict_alone(np.zeros((1, s.channels, s.input_size, s.input_size), np.float32))
         log.info("warmed up %s at batch sizes %s", self.path.name, batch_sizes)

@@ -316,6 +316,35 @@ def test_two_lanes_run_two_batches_at_once_and_never_three() -> None:
     asyncio.run(main())
 
 
+def test_a_request_alone_runs_on_the_all_core_model_and_one_beside_a_batch_does_not() -> None:
+    async def main() -> None:
+        model = FakeModel()
+        used: list[str] = []
+
+        def lane(x: np.ndarray) -> dict[str, np.ndarray]:
+            used.append("lane")
+            return {"grasp": x[:, 0, 0, :2].copy()}
+
+        def alone(x: np.ndarray) -> dict[str, np.ndarray]:
+            used.append("alone")
+            return {"grasp": x[:, 0, 0, :2].copy()}
+
+        b = await make(model, lanes=2, max_batch_delay_s=0.0)
+        loop = asyncio.get_running_loop()
+        assert await loop.run_in_executor(None, b.try_inline, sample(1), far(), lane, alone) is not None
+        model.gate.clear()
+        held = asyncio.ensure_future(b.submit(sample(2), far()))
+        await until(model.entered.is_set, "a batch holding one lane")
+        # One lane left: the request runs inline, but on a lane's share of the cores, not all of them.
+        assert await loop.run_in_executor(None, b.try_inline, sample(3), far(), lane, alone) is not None
+        assert used == ["alone", "lane"]
+        model.gate.set()
+        await held
+        await b.close()
+
+    asyncio.run(main())
+
+
 # --------------------------------------------------------------------------- it cannot hang
 
 

@@ -125,3 +125,10 @@ def test_lanes_share_the_cores_between_their_sessions(tmp_path: Path) -> None:
     assert Settings(inference_lanes=2, intra_op_threads=3).intra_op() == 3  # an explicit count wins
     rt = OnnxRuntime(path, two)
     assert rt.session.get_session_options().intra_op_num_threads == two.intra_op()
+    # A request alone gets all the cores (a second session) where the lanes split them; same answers.
+    x = np.random.default_rng(0).normal(size=(1, 3, 224, 224)).astype(np.float32)
+    if cores > 1:
+        assert rt._alone is not None and rt._alone.get_session_options().intra_op_num_threads == cores
+    for role, arr in rt.predict(x).items():
+        np.testing.assert_allclose(rt.predict_alone(x)[role], arr, rtol=1e-5, atol=1e-5)
+    assert OnnxRuntime(path, one)._alone is None
