@@ -328,6 +328,16 @@ def main() -> int:
         f"raw request {p.raw_req.ByteSize() / 1e6:.2f} MB"
     )
     print(f"cpus: {os.cpu_count()}, load average before: {os.getloadavg()[0]:.2f}; server env {env or 'defaults'}")
+    eff = Settings(**{k.removeprefix("GRASP_").lower(): v for k, v in env.items()})
+    result["server"] = {
+        "inference_lanes": eff.inference_lanes,
+        "intra_op_threads": eff.intra_op(),
+        "max_batch_size": eff.max_batch_size,
+        "max_batch_delay_ms": eff.max_batch_delay_ms,
+        "intra_op_spinning": eff.intra_op_spinning,
+        "preprocess_workers": eff.cpu_threads(eff.preprocess_workers),
+    }
+    print("server 'on': " + ", ".join(f"{k} {v}" for k, v in result["server"].items()) + "; 'off': max_batch_size 1")
     sys.stdout.flush()
 
     x1 = prepare(p.rgb, p.depth, card)[0]  # a real frame: some kernels' speed depends on the values
@@ -406,7 +416,8 @@ def main() -> int:
             close()
         ms_of = {k: statistics.median(m for m, _ in v) for k, v in curve.items()}
         ips_of = {k: statistics.median(r for _, r in v) for k, v in curve.items()}
-        b1_setup = min(setups, key=lambda st: ms_of[(st, 1)])
+        # (the side-by-side set-up has no batch-1 time of its own: each of its runs shares the cores)
+        b1_setup = min((st for st in setups if setups[st][1] == 1), key=lambda st: ms_of[(st, 1)])
         best_setup, best_b = max(ips_of, key=lambda k: ips_of[k])
         model_b1_ms, model_best = ms_of[(b1_setup, 1)], ips_of[(best_setup, best_b)]
         result["model_curve"] = {f"{st} b{b}": {"ms": ms_of[(st, b)], "img_s": ips_of[(st, b)]} for st, b in curve}
