@@ -277,3 +277,22 @@ def test_health_and_reflection(channel) -> None:
         assert resp.status == health_pb2.HealthCheckResponse.SERVING
     services = ProtoReflectionDescriptorDatabase(channel).get_services()
     assert "grasp.v1.GraspDetector" in services and "grpc.health.v1.Health" in services
+
+
+def test_parse_and_encode_are_timed_for_unary_calls_and_stream_frames(stub, frame, server: ServerThread) -> None:
+    stage = server.server.metrics.stage_duration
+
+    def counts() -> dict[str, float]:
+        return {
+            s.labels["stage"]: s.value
+            for m in stage.collect()
+            for s in m.samples
+            if s.name.endswith("_count") and s.labels["stage"] in ("parse", "encode", "handoff")
+        }
+
+    before = counts()
+    stub.Detect(raw_request(*frame))
+    assert len(list(stub.StreamDetect(iter([raw_request(*frame, sequence=i) for i in range(3)])))) == 3
+    after = counts()
+    # Once per unary call and once per stream frame, each stage.
+    assert {s: after[s] - before[s] for s in after} == {"parse": 4, "encode": 4, "handoff": 4}
