@@ -20,12 +20,13 @@ import grpc
 import grpc.aio
 import numpy as np
 
-from client.frames import Frame
-from client.http_transport import DetectOptions
-from client.retry import RetryPolicy
-from client.types import Category, DeadlineExceeded, Detection, Grasp, GraspError, Pose, Unavailable
-from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
-from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
+from grasp_client import codec
+from grasp_client.frames import Frame
+from grasp_client.grpc_gen.grasp.v1 import grasp_pb2 as pb
+from grasp_client.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
+from grasp_client.http_transport import DetectOptions
+from grasp_client.retry import RetryPolicy
+from grasp_client.types import Category, DeadlineExceeded, Detection, Grasp, GraspError, Pose, Unavailable
 
 ENCODINGS = ("raw", "encoded")
 _MAX_MESSAGE = 64 * 1024 * 1024
@@ -39,6 +40,9 @@ CHANNEL_OPTIONS: list[tuple[str, Any]] = [
     ("grpc.initial_reconnect_backoff_ms", 50),
     ("grpc.min_reconnect_backoff_ms", 50),
     ("grpc.max_reconnect_backoff_ms", 1000),
+    # Behind a headless Service (deploy/k8s) DNS names every pod: spread calls over all of them rather
+    # than pin the channel to the first (gRPC's default); with one address it is the same as before.
+    ("grpc.lb_policy_name", "round_robin"),
 ]
 
 _DTYPES = {
@@ -71,13 +75,19 @@ def build_request(
     """A ``DetectRequest`` for one frame (the load test builds these once per payload)."""
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
-    has_depth = frame.depth is not None
-    if encoding == "raw":
+    # Raw needs pixels; a file or bytes can only be decoded with OpenCV (the client's "images" extra), so
+    # without it such an image travels as its own bytes and the server decodes it.
+    decodable = codec.can_decode()
+    if encoding == "raw" and (decodable or isinstance(frame.rgb, np.ndarray)):
         rgb = raw_image(frame.rgb_array())
-        depth = raw_image(frame.depth_array()) if has_depth else None
     else:
         rgb = pb.Image(encoded=frame.rgb_bytes(rgb_format))
-        depth = pb.Image(encoded=frame.depth_bytes()) if has_depth else None
+    depth: pb.Image | None = None
+    if frame.depth is not None:
+        if encoding == "raw" and (decodable or isinstance(frame.depth, np.ndarray)):
+            depth = raw_image(frame.depth_array())
+        else:
+            depth = pb.Image(encoded=frame.depth_bytes())
     req = pb.DetectRequest(rgb=rgb, depth=depth, top_k=opts.top_k, sequence=sequence, freshest_only=freshest_only)
     if opts.depth_scale is not None:
         req.depth_scale = opts.depth_scale
