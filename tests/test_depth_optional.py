@@ -21,7 +21,7 @@ import httpx
 import numpy as np
 import pytest
 
-from client import AsyncGraspClient, Camera, Frame, GraspClient, GraspError
+from grasp_client import AsyncGraspClient, Camera, Frame, GraspClient, GraspError
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
 from service.pipeline import decode_images, prepare, rank
