@@ -318,6 +318,7 @@ def main() -> int:
             "sha256": card.onnx.sha256,
         },
         "payload": p.what,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "cpus": os.cpu_count(),
         "load_before": os.getloadavg()[0],
         "env": env,
