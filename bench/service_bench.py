@@ -433,10 +433,15 @@ def main() -> int:
             f"{best_b}); best batch against batch 1: " + ", ".join(f"{st} {g:.2f}x" for st, g in gains.items())
         )
         result["model"].update(
-            {"b1_ms": model_b1_ms, "b1_setup": b1_setup, "best_img_s": model_best, "best": [best_setup, best_b]}
+            {
+                "b1_ms": model_b1_ms,
+                "b1_setup": b1_setup,
+                "best_img_s": model_best,
+                "best": [best_setup, best_b],
+                "batching_gain": gains,
+            }
         )
         ms = {1: model_b1_ms}
-        ips = {b: ips_of[(f"{cores} threads", b)] for b in BATCHES}
 
         if "latency" not in skip:
             med = {k: statistics.median(v) for k, v in lat.items() if v}
@@ -531,8 +536,7 @@ def main() -> int:
                         got.setdefault((kind, mode), []).append(rps)
                         errors[(kind, mode)] = errors.get((kind, mode), 0) + e
             nb, mean_b, buckets = batch_counts(delta(on.samples(), before))
-            gain_b = max(BATCHES, key=lambda b: ips[b])
-            model_gain = ips[gain_b] / ips[1]
+            model_gain = gains[f"{cores} threads"]
             print(
                 f"\n4. batching at {args.clients} clients, {args.duration:.0f} s per mode "
                 f"({args.rounds} alternating rounds):"
@@ -550,8 +554,9 @@ def main() -> int:
                 )
                 result["batching"][kind] = {"on": r_on, "off": r_off, "ratio": r_on / max(r_off, 1e-9), "rounds": per}
             print(
-                f"   the model's own gain, one run at a time on {cores} threads: {model_gain:.2f}x (batch {gain_b} "
-                "against batch 1); target for HTTP >= 1.5x"
+                "   the model's own gain from batching (its best batch against batch 1): "
+                + ", ".join(f"{st} {g:.2f}x" for st, g in gains.items())
+                + "; target for HTTP >= 1.5x"
             )
             sizes = []
             prev = 0.0
