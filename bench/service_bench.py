@@ -348,7 +348,7 @@ def main() -> int:
         def run() -> object:
             r, d = decode_stored(rgb_in, depth_in)  # what the server runs (depth converted where used)
             x, box = prepare(r, d, card)
-            out = rt.predict(x[None])
+            out = rt.predict_alone(x[None])  # what the server runs for a request that is alone
             return rank({k: v[0] for k, v in out.items()}, box, card, 5)
 
         return run
