@@ -122,8 +122,8 @@ def payload() -> Payload:
 class Served(ServeProcess):
     """``grasp-serve`` on free ports (tests/launcher.py)."""
 
-    def __init__(self, model: Path, env: dict[str, str]) -> None:
-        super().__init__(model, env=env, ready_timeout_s=120)
+    def __init__(self, model: Path, env: dict[str, str], cwd: Path = REPO) -> None:
+        super().__init__(model, env=env, ready_timeout_s=120, cwd=cwd)
         self.start()
 
     def samples(self) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
@@ -299,6 +299,12 @@ def main() -> int:
     ap.add_argument("--skip", default="", help="comma list of sections to skip: latency,streams,batching")
     ap.add_argument("--env", action="append", default=[], help="KEY=VALUE for both servers (GRASP_...)")
     ap.add_argument("--json", type=Path, help="write every figure here")
+    ap.add_argument(
+        "--baseline",
+        type=Path,
+        help="another checkout (e.g. the main branch): its grasp-serve, default settings, runs beside the others "
+        "for HTTP multipart and one gRPC stream at concurrency 1 and for HTTP at --clients",
+    )
     args = ap.parse_args()
     skip = set(filter(None, args.skip.split(",")))
     env = dict(kv.split("=", 1) for kv in args.env)
@@ -392,14 +398,20 @@ def main() -> int:
                 curve.setdefault((setup, b), []).append(model_rate(setup, b, max(2, runs // b)))
 
     servers = {"on": Served(model, env), "off": Served(model, {**env, "GRASP_MAX_BATCH_SIZE": "1"})}
+    base_kinds = ("http-multipart", "grpc-stream") if args.baseline else ()
+    if args.baseline:
+        servers["base"] = Served(model, {}, cwd=args.baseline.resolve())
     try:
         # ---------------------------------------------------------------- 1 + 2: model curve, latency
         curve: dict[tuple[str, int], list[tuple[float, float]]] = {}
         lat: dict[str, list[float]] = {k: [] for k in ("bare-bytes", "bare-raw", *TRANSPORTS)}
+        lat.update({f"base {k}": [] for k in base_kinds})
         stage_d: dict[str, dict[Any, float]] = {k: {} for k in TRANSPORTS}
         n = max(1, args.requests // args.rounds)
         on = servers["on"]
         made = {k: callers(k, on, p)() for k in TRANSPORTS} if "latency" not in skip else {}
+        if "latency" not in skip:
+            made.update({f"base {k}": callers(k, servers["base"], p)() for k in base_kinds})
         for _ in range(args.rounds):
             model_round(curve)
             if "latency" in skip:
@@ -413,6 +425,9 @@ def main() -> int:
                 lat[k] += samples_ms(call, n, warmup=0)
                 for key, v in delta(on.samples(), before).items():
                     stage_d[k][key] = stage_d[k].get(key, 0.0) + v
+            for k in base_kinds:
+                made[f"base {k}"][0]()
+                lat[f"base {k}"] += samples_ms(made[f"base {k}"][0], n, warmup=0)
         for _, close in made.values():
             close()
         ms_of = {k: statistics.median(m for m, _ in v) for k, v in curve.items()}
@@ -490,6 +505,13 @@ def main() -> int:
                     "client_and_sockets_ms": rest,
                     "stages_ms": st,
                 }
+            for k in base_kinds:
+                base_p50 = statistics.median(lat[f"base {k}"])
+                print(
+                    f"   baseline {args.baseline} {k}: p50 {base_p50:.2f} ms "
+                    f"(this checkout {med[k]:.2f} ms = {med[k] / base_p50:.2f}x)"
+                )
+                result["latency"][f"baseline {k}"] = base_p50
             print("   (stages: the server's mean ms per request; server: its own request time; rest: mean - server,")
             print("    i.e. the client and the sockets. Targets: HTTP multipart <= 1.3x bare; stream <= 1.3x model b1)")
         sys.stdout.flush()
@@ -531,7 +553,7 @@ def main() -> int:
             before = on.samples()
             for _ in range(args.rounds):
                 for kind in ("http-multipart", "grpc-raw"):
-                    for mode in ("on", "off"):
+                    for mode in ("on", "off", "base") if kind == "http-multipart" and args.baseline else ("on", "off"):
                         rps, e = closed_loop(callers(kind, servers[mode], p), args.clients, seg)
                         got.setdefault((kind, mode), []).append(rps)
                         errors[(kind, mode)] = errors.get((kind, mode), 0) + e
@@ -553,6 +575,14 @@ def main() -> int:
                     f" (per round {per}); errors {errors[(kind, 'on')]}/{errors[(kind, 'off')]}"
                 )
                 result["batching"][kind] = {"on": r_on, "off": r_off, "ratio": r_on / max(r_off, 1e-9), "rounds": per}
+            if args.baseline:
+                r_base = statistics.fmean(got[("http-multipart", "base")])
+                r_on = result["batching"]["http-multipart"]["on"]
+                print(
+                    f"   baseline {args.baseline} http-multipart: {r_base:6.1f} req/s "
+                    f"(this checkout {r_on / r_base:.2f}x)"
+                )
+                result["batching"]["baseline http-multipart"] = r_base
             print(
                 "   the model's own gain from batching (its best batch against batch 1): "
                 + ", ".join(f"{st} {g:.2f}x" for st, g in gains.items())
