@@ -318,7 +318,7 @@ def test_stored_depth_preprocesses_exactly_as_converted_depth_on_real_frames(cor
 
 @given(
     st.sampled_from([np.uint16, np.float32, np.float64]),
-    st.sampled_from([None, 1e-3, 1.0, 1e-44, 1e30, 7.5]),
+    st.sampled_from([None, 1e-3, 1.0, 1e-44, 1e-46, 1e30, 1e35, 7.5]),
     st.integers(0, 2**32 - 1),
 )
 def test_stored_depth_is_as_depth_pixel_for_pixel(dtype: type, scale: float | None, seed: int) -> None:
