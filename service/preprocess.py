@@ -414,8 +414,11 @@ class StoredDepth:
 
     def any_valid(self) -> bool:
         """``self.metres().any()``, without converting the image where the stored values tell."""
-        v, s = self.values, np.float32(self.scale)
-        if v.dtype == np.uint16 and np.float32(1.0) * s > 0 and np.float32(65535.0) * s < np.inf:
+        v = self.values
+        with np.errstate(over="ignore", under="ignore"):
+            s = np.float32(self.scale)
+            units_ok = np.float32(1.0) * s > 0 and np.float32(65535.0) * s < np.inf
+        if v.dtype == np.uint16 and units_ok:
             return bool(v.any())  # every unit from 1 to 65535 is then a positive finite float32 depth
         if v.dtype == np.float32 and self.scale == 1.0:
             return bool(((v > 0) & (v < np.inf)).any())
