@@ -52,6 +52,7 @@ from typing import Any
 import grpc
 import httpx
 import numpy as np
+import psutil
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -239,11 +240,16 @@ def samples_ms(fn: Callable[[], object], n: int, warmup: int = 2) -> list[float]
 
 
 def closed_loop(
-    make: Callable[[], tuple[Caller, Callable[[], None]]], concurrency: int, duration: float, warmup: float = 0.5
+    make: Callable[[], tuple[Caller, Callable[[], None]]],
+    concurrency: int,
+    duration: float,
+    warmup: float = 0.5,
+    totals: list[int] | None = None,
 ) -> tuple[float, int]:
     """``concurrency`` threads call as fast as they can; answers counted over ``duration`` s after ``warmup``."""
     window = [0.0, 0.0]  # start, stop: set once every client is connected
     counts = [0] * concurrency
+    every = [0] * concurrency  # answers, warm-up included
     errors = [0] * concurrency
     ready = threading.Barrier(concurrency + 1)
     go = threading.Event()
@@ -257,6 +263,7 @@ def closed_loop(
             while time.monotonic() < stop:
                 try:
                     call()
+                    every[i] += 1
                     # An answer counts when it arrives inside the window.
                     if stop > time.monotonic() >= start:
                         counts[i] += 1
@@ -275,6 +282,8 @@ def closed_loop(
     go.set()
     for t in threads:
         t.join(duration + warmup + 60)
+    if totals is not None:
+        totals.append(sum(every))
     return sum(counts) / duration, sum(errors)
 
 
@@ -366,15 +375,19 @@ def main() -> int:
     rts = {1: OnnxRuntime(model, Settings(intra_op_threads=1)), cores: OnnxRuntime(model, Settings())}
     setups = {"1 thread": (1, 1), f"{cores} threads": (cores, 1), f"{cores} x 1 thread": (1, cores)}
 
-    def model_rate(setup: str, b: int, runs: int) -> tuple[float, float]:
-        """(ms per batch, images/s) of ``runs`` batches of ``b`` per side-by-side run."""
+    def model_rate(setup: str, b: int, runs: int) -> tuple[float, float, float]:
+        """(ms per batch, images/s, CPU ms per image) of ``runs`` batches of ``b`` per side-by-side run.
+
+        CPU is this process's (every thread: onnxruntime's own too); the servers are idle meanwhile.
+        """
         threads, side = setups[setup]
         run = rts[threads].predict
         x = xs[b]
         run(x)
+        c0 = time.process_time()
         if side == 1:
             t = statistics.median(samples_ms(lambda: run(x), runs, warmup=0))
-            return t, b * 1000 / t
+            return t, b * 1000 / t, (time.process_time() - c0) * 1000 / (runs * b)
         go = threading.Barrier(side + 1)
         per: list[float] = []
 
@@ -390,9 +403,9 @@ def main() -> int:
         for w in workers:
             w.join()
         wall = time.perf_counter() - t0
-        return statistics.median(per), side * runs * b / wall
+        return statistics.median(per), side * runs * b / wall, (time.process_time() - c0) * 1000 / (side * runs * b)
 
-    def model_round(curve: dict[tuple[str, int], list[tuple[float, float]]], runs: int = 24) -> None:
+    def model_round(curve: dict[tuple[str, int], list[tuple[float, float, float]]], runs: int = 24) -> None:
         for setup in setups:
             for b in BATCHES:
                 curve.setdefault((setup, b), []).append(model_rate(setup, b, max(2, runs // b)))
@@ -403,7 +416,7 @@ def main() -> int:
         servers["base"] = Served(model, {}, cwd=args.baseline.resolve())
     try:
         # ---------------------------------------------------------------- 1 + 2: model curve, latency
-        curve: dict[tuple[str, int], list[tuple[float, float]]] = {}
+        curve: dict[tuple[str, int], list[tuple[float, float, float]]] = {}
         lat: dict[str, list[float]] = {k: [] for k in ("bare-bytes", "bare-raw", *TRANSPORTS)}
         lat.update({f"base {k}": [] for k in base_kinds})
         stage_d: dict[str, dict[Any, float]] = {k: {} for k in TRANSPORTS}
@@ -430,17 +443,21 @@ def main() -> int:
                 lat[f"base {k}"] += samples_ms(made[f"base {k}"][0], n, warmup=0)
         for _, close in made.values():
             close()
-        ms_of = {k: statistics.median(m for m, _ in v) for k, v in curve.items()}
-        ips_of = {k: statistics.median(r for _, r in v) for k, v in curve.items()}
+        ms_of = {k: statistics.median(m for m, _, _ in v) for k, v in curve.items()}
+        ips_of = {k: statistics.median(r for _, r, _ in v) for k, v in curve.items()}
+        cpu_of = {k: statistics.median(c for _, _, c in v) for k, v in curve.items()}
         # (the side-by-side set-up has no batch-1 time of its own: each of its runs shares the cores)
         b1_setup = min((st for st in setups if setups[st][1] == 1), key=lambda st: ms_of[(st, 1)])
         best_setup, best_b = max(ips_of, key=lambda k: ips_of[k])
         model_b1_ms, model_best = ms_of[(b1_setup, 1)], ips_of[(best_setup, best_b)]
-        result["model_curve"] = {f"{st} b{b}": {"ms": ms_of[(st, b)], "img_s": ips_of[(st, b)]} for st, b in curve}
+        result["model_curve"] = {
+            f"{st} b{b}": {"ms": ms_of[(st, b)], "img_s": ips_of[(st, b)], "cpu_ms_per_img": cpu_of[(st, b)]}
+            for st, b in curve
+        }
         print(f"\n1. the model alone (onnxruntime through OnnxRuntime), median of {args.rounds} rounds:")
-        print("   batch" + "".join(f"{st:>26s}" for st in setups))
+        print("   batch" + "".join(f"{st + ': ms, img/s, CPU ms/img':>36s}" for st in setups))
         for b in BATCHES:
-            cells = "".join(f"{ms_of[(st, b)]:8.2f} ms {ips_of[(st, b)]:6.1f} img/s" for st in setups)
+            cells = "".join(f"{ms_of[(st, b)]:11.2f} {ips_of[(st, b)]:11.1f} {cpu_of[(st, b)]:13.2f}" for st in setups)
             print(f"   {b:5d}{cells}")
         gains = {st: max(ips_of[(st, b)] for b in BATCHES) / ips_of[(st, 1)] for st in setups}
         print(
@@ -549,12 +566,23 @@ def main() -> int:
         if "batching" not in skip:
             seg = args.duration / args.rounds
             got: dict[tuple[str, str], list[float]] = {}
+            cpu: dict[tuple[str, str], list[tuple[float, float]]] = {}
             errors: dict[tuple[str, str], int] = {}
             before = on.samples()
             for _ in range(args.rounds):
                 for kind in ("http-multipart", "grpc-raw"):
                     for mode in ("on", "off", "base") if kind == "http-multipart" and args.baseline else ("on", "off"):
-                        rps, e = closed_loop(callers(kind, servers[mode], p), args.clients, seg)
+                        srv_proc = psutil.Process(servers[mode].pid)
+                        c_srv, c_cli = sum(srv_proc.cpu_times()[:2]), time.process_time()
+                        total: list[int] = []
+                        rps, e = closed_loop(callers(kind, servers[mode], p), args.clients, seg, totals=total)
+                        answered = max(total[0], 1)  # every answer, warm-up included, as the CPU time is
+                        cpu.setdefault((kind, mode), []).append(
+                            (
+                                (sum(srv_proc.cpu_times()[:2]) - c_srv) * 1000 / answered,
+                                (time.process_time() - c_cli) * 1000 / answered,
+                            )
+                        )
                         got.setdefault((kind, mode), []).append(rps)
                         errors[(kind, mode)] = errors.get((kind, mode), 0) + e
             nb, mean_b, buckets = batch_counts(delta(on.samples(), before))
@@ -574,7 +602,19 @@ def main() -> int:
                     f"= {r_on / max(r_off, 1e-9):.2f}x"
                     f" (per round {per}); errors {errors[(kind, 'on')]}/{errors[(kind, 'off')]}"
                 )
-                result["batching"][kind] = {"on": r_on, "off": r_off, "ratio": r_on / max(r_off, 1e-9), "rounds": per}
+                c = {m: [statistics.fmean(x[i] for x in cpu[(kind, m)]) for i in (0, 1)] for m in ("on", "off")}
+                print(
+                    f"   {'':15s} CPU ms per answer, server / client: on {c['on'][0]:.1f} / {c['on'][1]:.1f}, "
+                    f"off {c['off'][0]:.1f} / {c['off'][1]:.1f}"
+                )
+                result["batching"][kind] = {
+                    "on": r_on,
+                    "off": r_off,
+                    "ratio": r_on / max(r_off, 1e-9),
+                    "rounds": per,
+                    "cpu_ms_per_answer": {"server_on": c["on"][0], "client_on": c["on"][1]}
+                    | {"server_off": c["off"][0], "client_off": c["off"][1]},
+                }
             if args.baseline:
                 r_base = statistics.fmean(got[("http-multipart", "base")])
                 r_on = result["batching"]["http-multipart"]["on"]
