@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import binascii
 import json
 import logging
 import time
@@ -15,56 +14,38 @@ import uuid
 from typing import Any
 
 import orjson
-import pybase64
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import ApiKeyMiddleware
 from service.demo import install_demo
-from service.errors import BadInput, BadRequest, ServiceError, TooLarge, UnsupportedMediaType
+from service.errors import ServiceError, TooLarge
 from service.limits import BodyBudget
 from service.metrics import CONTENT_TYPE, Metrics
-from service.multipart import parse_form
-from service.pipeline import Camera, Detector, Options, detection_json
+from service.parsing import ErrorBody, GraspRequestJSON, error_response, parse_grasp_request, validation_message
+from service.pipeline import Detector, detection_json
+from service.render import render_router
 from service.settings import Settings
 
 log = logging.getLogger("service.access")
 
-FORM_FIELDS = {"rgb", "depth", "top_k", "depth_scale", "camera", "frame_id"}
+# --------------------------------------------------------------------------- response schemas (the OpenAPI docs)
 
 
-# --------------------------------------------------------------------------- schemas (also the OpenAPI docs)
+class JSONBytes(Response):
+    """JSON by orjson: several times faster than ``json.dumps`` on the float lists of a detection, and it
+    writes NaN as ``null`` instead of refusing it."""
 
+    media_type = "application/json"
 
-class CameraModel(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    fx: float = Field(gt=0)
-    fy: float = Field(gt=0)
-    cx: float
-    cy: float
-
-
-class GraspRequestJSON(BaseModel):
-    """JSON form of ``POST /v1/grasp``: images base64-encoded."""
-
-    model_config = ConfigDict(extra="forbid")
-    rgb: str = Field(description="base64 PNG/JPEG, 8-bit RGB")
-    depth: str | None = Field(
-        default=None,
-        description="base64 16-bit PNG (mm), float32 TIFF (m) or .npy. May be left out when the model's card "
-        'says "depth": "optional" (GET /v1/models): the model then runs on an empty depth channel, the answer '
-        'has "depth_used": false and every pose is null; with a "required" model, leaving it out is a 422',
-    )
-    top_k: int = Field(default=5, description="how many grasps to return")
-    depth_scale: float | None = Field(default=None, gt=0, description="metres per stored depth unit")
-    camera: CameraModel | None = Field(default=None, description="pinhole intrinsics; adds each grasp's 3-D pose")
-    frame_id: str = Field(default="", max_length=256, description="echoed in each pose")
+    def render(self, content: Any) -> bytes:
+        return orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 class PoseOut(BaseModel):
@@ -103,29 +84,6 @@ class GraspResponse(BaseModel):
     categories: list[CategoryOut]
     timing_ms: dict[str, float]
     depth_used: bool = Field(description="true when the request sent depth; false when the model ran without it")
-
-
-class ErrorDetail(BaseModel):
-    code: str
-    message: str
-
-
-class ErrorBody(BaseModel):
-    error: ErrorDetail
-
-
-class JSONBytes(Response):
-    """JSON by orjson: several times faster than ``json.dumps`` on the float lists of a detection, and it
-    writes NaN as ``null`` instead of refusing it."""
-
-    media_type = "application/json"
-
-    def render(self, content: Any) -> bytes:
-        return orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY)
-
-
-def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
 
 
 # --------------------------------------------------------------------------- ASGI middleware
@@ -207,112 +165,6 @@ class AccessMiddleware:
             )
 
 
-# --------------------------------------------------------------------------- request parsing
-
-
-def _b64(value: str, what: str) -> bytes:
-    # pybase64 (SIMD): 30x faster than binascii on a 2 MB image, with the same strictness; it runs on the event loop.
-    try:
-        return pybase64.b64decode(value, validate=True)
-    except (binascii.Error, ValueError):
-        raise BadRequest(f"{what}: not valid base64") from None
-
-
-def _validation_message(exc: ValidationError | RequestValidationError) -> str:
-    parts = []
-    for e in exc.errors()[:5]:
-        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body") or "body"
-        parts.append(f"{loc}: {e.get('msg', 'invalid')}")
-    return "; ".join(parts)
-
-
-def _parse_json(body: bytes) -> tuple[bytes, bytes | None, Options]:
-    try:
-        req = GraspRequestJSON.model_validate_json(body)
-    except ValidationError as exc:
-        if any(e.get("type") == "json_invalid" for e in exc.errors()):
-            raise BadRequest("request body is not valid JSON") from None
-        raise BadInput(_validation_message(exc)) from None
-    cam = Camera(**req.camera.model_dump()) if req.camera else None
-    opts = Options(top_k=req.top_k, depth_scale=req.depth_scale, camera=cam, frame_id=req.frame_id)
-    return _b64(req.rgb, "rgb"), None if req.depth is None else _b64(req.depth, "depth"), opts
-
-
-def form_number(value: Any, name: str, kind: type) -> Any:
-    if not isinstance(value, str):
-        raise BadInput(f"{name} must be a plain form field")
-    try:
-        return kind(value)
-    except ValueError:
-        raise BadInput(f"{name} must be a {kind.__name__}, got {value[:40]!r}") from None
-
-
-def _parse_form(body: bytes, content_type: str) -> tuple[bytes, bytes | None, Options]:
-    form = parse_form(body, content_type, max_files=2, max_fields=len(FORM_FIELDS), max_part_size=64 * 1024)
-    unknown = set(form) - FORM_FIELDS
-    if unknown:
-        raise BadInput(f"unknown form fields: {', '.join(sorted(unknown))} (allowed: {', '.join(sorted(FORM_FIELDS))})")
-    files: dict[str, bytes] = {}
-    for name in ("rgb", "depth"):
-        f = form.get(name)
-        if f is None:
-            if name == "depth":  # whether the model may go without is the pipeline's call (its card)
-                continue
-            raise BadInput(f"{name}: missing file")
-        if f.filename is None:
-            raise BadInput(f"{name} must be sent as a file part (with a filename)")
-        files[name] = f.data
-
-    def field(name: str) -> str | None:
-        part = form.get(name)
-        if part is not None and part.filename is not None:
-            raise BadInput(f"{name} must be a plain form field")
-        return None if part is None else part.value
-
-    tk = field("top_k")
-    top_k = form_number("5" if tk is None else tk, "top_k", int)
-    ds = field("depth_scale")
-    depth_scale = None if ds is None else form_number(ds, "depth_scale", float)
-    if depth_scale is not None and not depth_scale > 0:
-        raise BadInput("depth_scale must be a positive number")
-    cam = None
-    if (raw_cam := form.get("camera")) is not None:
-        if raw_cam.filename is not None:
-            raise BadInput("camera must be a JSON form field {fx, fy, cx, cy}")
-        try:
-            cm = CameraModel.model_validate_json(raw_cam.value)
-        except ValidationError as exc:
-            raise BadInput("camera: " + _validation_message(exc)) from None
-        cam = Camera(**cm.model_dump())
-    frame_part = form.get("frame_id")
-    if frame_part is not None and (frame_part.filename is not None or len(frame_part.value) > 256):
-        raise BadInput("frame_id must be a string of at most 256 characters")
-    frame_id = "" if frame_part is None else frame_part.value
-    return files["rgb"], files.get("depth"), Options(top_k, depth_scale, cam, frame_id)
-
-
-async def parse_grasp_request(request: Request, metrics: Metrics | None = None) -> tuple[bytes, bytes | None, Options]:
-    """The body of ``POST /v1/grasp`` (and of every endpoint that takes the same request): multipart or JSON.
-
-    Depth is ``None`` where the request left it out. The body is read whole first (it is bounded by
-    ``max_body_bytes``) and parsed in memory: see :mod:`service.multipart`. ``metrics`` gets the
-    ``receive`` and ``parse`` stages.
-    """
-    content_type = request.headers.get("content-type", "")
-    ctype = content_type.split(";")[0].strip().lower()
-    if ctype not in ("multipart/form-data", "application/json"):
-        raise UnsupportedMediaType(
-            f"content type {ctype or '(none)'!r} is not supported; send multipart/form-data or application/json"
-        )
-    t0 = time.perf_counter()
-    body = await request.body()
-    t1 = time.perf_counter()
-    parsed = _parse_form(body, content_type) if ctype == "multipart/form-data" else _parse_json(body)
-    if metrics is not None:
-        metrics.observe_stages({"receive": t1 - t0, "parse": time.perf_counter() - t1})
-    return parsed
-
-
 # --------------------------------------------------------------------------- the app
 
 
@@ -342,7 +194,7 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         metrics.rejected.labels("bad_input").inc()
-        return error_response(422, "bad_input", _validation_message(exc))
+        return error_response(422, "bad_input", validation_message(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -363,6 +215,7 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
 
     json_schema = GraspRequestJSON.model_json_schema(ref_template="#/components/schemas/{model}")
     json_defs = json_schema.pop("$defs", {})
+    json_schema["properties"]["top_k"]["default"] = settings.default_top_k
     form_schema = {
         "type": "object",
         "required": ["rgb"],
@@ -374,7 +227,7 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
                 "description": "16-bit PNG (mm), float32 TIFF (m), .npy. May be left out when the model's card says "
                 '"depth": "optional" (then "depth_used" is false and poses are null); else a 422',
             },
-            "top_k": {"type": "integer", "default": 5},
+            "top_k": {"type": "integer", "default": settings.default_top_k},
             "depth_scale": {"type": "number"},
             "camera": {"type": "string", "description": 'JSON {"fx", "fy", "cx", "cy"}'},
             "frame_id": {"type": "string"},
@@ -400,10 +253,13 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
         # Refuse before reading and parsing the body: under overload, parsing bodies only to refuse them
         # would keep the event loop busy and delay every other connection.
         detector.admit()
-        rgb, depth, opts = await parse_grasp_request(request, metrics)
-        det = await detector.detect(
-            rgb, depth, opts, detector.deadline(arrived=getattr(request.state, "arrived", None))
-        )
+        deadline = detector.deadline(arrived=getattr(request.state, "arrived", None))
+
+        async def run_blocking(fn: Any, *args: Any) -> Any:
+            return await detector.offload(fn, *args, deadline=deadline)
+
+        req = await parse_grasp_request(request, settings.default_top_k, run_blocking, metrics)
+        det = await detector.detect(req.rgb, req.depth, req.options, deadline)
         t0 = time.perf_counter()
         resp = JSONBytes(detection_json(det, det.model or detector.card))
         metrics.observe_stages({"encode": time.perf_counter() - t0})
@@ -445,6 +301,7 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+    app.include_router(render_router(detector, settings))
     install_demo(app)
     if settings.api_key is not None:
         # Added first, so it runs inside AccessMiddleware: refused calls are still logged and counted.
