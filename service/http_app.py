@@ -13,6 +13,7 @@ import time
 import uuid
 from typing import Any
 
+import orjson
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
@@ -35,6 +36,16 @@ from service.settings import Settings
 log = logging.getLogger("service.access")
 
 # --------------------------------------------------------------------------- response schemas (the OpenAPI docs)
+
+
+class JSONBytes(Response):
+    """JSON by orjson: several times faster than ``json.dumps`` on the float lists of a detection, and it
+    writes NaN as ``null`` instead of refusing it."""
+
+    media_type = "application/json"
+
+    def render(self, content: Any) -> bytes:
+        return orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 class PoseOut(BaseModel):
@@ -247,9 +258,12 @@ def create_app(settings: Settings, detector: Detector) -> FastAPI:
         async def run_blocking(fn: Any, *args: Any) -> Any:
             return await detector.offload(fn, *args, deadline=deadline)
 
-        req = await parse_grasp_request(request, settings.default_top_k, run_blocking)
+        req = await parse_grasp_request(request, settings.default_top_k, run_blocking, metrics)
         det = await detector.detect(req.rgb, req.depth, req.options, deadline)
-        return JSONResponse(detection_json(det, det.model or detector.card))
+        t0 = time.perf_counter()
+        resp = JSONBytes(detection_json(det, det.model or detector.card))
+        metrics.observe_stages({"encode": time.perf_counter() - t0})
+        return resp
 
     @app.get("/healthz", summary="Liveness")
     async def healthz() -> dict[str, str]:

@@ -5,24 +5,28 @@ Used by :mod:`service.http_app` (``/v1/grasp``), :mod:`service.render` (``/v1/gr
 
 The CPU-heavy part of a JSON request (validating up to ``max_body_bytes`` of JSON and decoding the
 base64 images) runs through ``run_blocking``, the detector's pool (:meth:`service.pipeline.Detector.offload`),
-never on the event loop: 32 MB of base64 is tens of milliseconds during which no other connection
-would be served.
+never on the event loop: 32 MB of base64 is milliseconds during which no other connection would be
+served. A multipart body is parsed in memory (:mod:`service.multipart`), where Starlette's ``form()``
+spooled file parts to disk past 1 MB through the thread pool, one hand-off per chunk.
 """
 
 from __future__ import annotations
 
 import binascii
+import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
+import pybase64
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from starlette.datastructures import UploadFile
 from starlette.requests import Request
 
 from service.errors import BadInput, BadRequest, UnsupportedMediaType
+from service.metrics import Metrics
+from service.multipart import parse_form
 from service.pipeline import Camera, Options
 
 FORM_FIELDS = {"rgb", "depth", "top_k", "depth_scale", "camera", "frame_id"}
@@ -95,8 +99,9 @@ class GraspRequest:
 
 
 def _b64(value: str, what: str) -> bytes:
+    # pybase64 (SIMD): 0.1 ms for the 2.2 MB of a Cornell pair where binascii takes about 5, as strict.
     try:
-        return binascii.a2b_base64(value, strict_mode=True)
+        return pybase64.b64decode(value, validate=True)
     except (binascii.Error, ValueError):
         raise BadRequest(f"{what}: not valid base64") from None
 
@@ -131,55 +136,71 @@ def form_depth_scale(value: Any) -> float | None:
     return depth_scale
 
 
-async def _parse_form(request: Request, default_top_k: int) -> GraspRequest:
-    form = await request.form(max_files=2, max_fields=len(FORM_FIELDS), max_part_size=64 * 1024)
-    try:
-        unknown = set(form.keys()) - FORM_FIELDS
-        if unknown:
-            raise BadInput(
-                f"unknown form fields: {', '.join(sorted(unknown))} (allowed: {', '.join(sorted(FORM_FIELDS))})"
-            )
-        files: dict[str, bytes] = {}
-        for name in ("rgb", "depth"):
-            f = form.get(name)
-            if f is None:
-                if name == "depth":  # whether the model may go without is the pipeline's call (its card)
-                    continue
-                raise BadInput(f"{name}: missing file")
-            if not isinstance(f, UploadFile):
-                raise BadInput(f"{name} must be sent as a file part (with a filename)")
-            files[name] = await f.read()
-        raw_top_k = form.get("top_k")
-        top_k = default_top_k if raw_top_k is None else form_number(raw_top_k, "top_k", int)
-        depth_scale = form_depth_scale(form.get("depth_scale"))
-        cam = None
-        if (raw_cam := form.get("camera")) is not None:
-            if not isinstance(raw_cam, str):
-                raise BadInput("camera must be a JSON form field {fx, fy, cx, cy}")
-            try:
-                cm = CameraModel.model_validate_json(raw_cam)
-            except ValidationError as exc:
-                raise BadInput("camera: " + validation_message(exc)) from None
-            cam = Camera(**cm.model_dump())
-        frame_id = form.get("frame_id", "")
-        if not isinstance(frame_id, str) or len(frame_id) > 256:
-            raise BadInput("frame_id must be a string of at most 256 characters")
-        return GraspRequest(files["rgb"], files.get("depth"), Options(top_k, depth_scale, cam, frame_id))
-    finally:
-        await form.close()
+def parse_form_body(body: bytes, content_type: str, default_top_k: int) -> GraspRequest:
+    """A multipart body, read whole, -> :class:`GraspRequest` (parsed in memory: :mod:`service.multipart`)."""
+    form = parse_form(body, content_type, max_files=2, max_fields=len(FORM_FIELDS), max_part_size=64 * 1024)
+    unknown = set(form) - FORM_FIELDS
+    if unknown:
+        raise BadInput(f"unknown form fields: {', '.join(sorted(unknown))} (allowed: {', '.join(sorted(FORM_FIELDS))})")
+    files: dict[str, bytes] = {}
+    for name in ("rgb", "depth"):
+        f = form.get(name)
+        if f is None:
+            if name == "depth":  # whether the model may go without is the pipeline's call (its card)
+                continue
+            raise BadInput(f"{name}: missing file")
+        if f.filename is None:
+            raise BadInput(f"{name} must be sent as a file part (with a filename)")
+        files[name] = f.data
+
+    def field(name: str) -> str | None:
+        part = form.get(name)
+        if part is not None and part.filename is not None:
+            raise BadInput(f"{name} must be a plain form field")
+        return None if part is None else part.value
+
+    raw_top_k = field("top_k")
+    top_k = default_top_k if raw_top_k is None else form_number(raw_top_k, "top_k", int)
+    depth_scale = form_depth_scale(field("depth_scale"))
+    cam = None
+    if (raw_cam := form.get("camera")) is not None:
+        if raw_cam.filename is not None:
+            raise BadInput("camera must be a JSON form field {fx, fy, cx, cy}")
+        try:
+            cm = CameraModel.model_validate_json(raw_cam.value)
+        except ValidationError as exc:
+            raise BadInput("camera: " + validation_message(exc)) from None
+        cam = Camera(**cm.model_dump())
+    frame_part = form.get("frame_id")
+    if frame_part is not None and (frame_part.filename is not None or len(frame_part.value) > 256):
+        raise BadInput("frame_id must be a string of at most 256 characters")
+    frame_id = "" if frame_part is None else frame_part.value
+    return GraspRequest(files["rgb"], files.get("depth"), Options(top_k, depth_scale, cam, frame_id))
 
 
-async def parse_grasp_request(request: Request, default_top_k: int, run_blocking: RunBlocking) -> GraspRequest:
+async def parse_grasp_request(
+    request: Request, default_top_k: int, run_blocking: RunBlocking, metrics: Metrics | None = None
+) -> GraspRequest:
     """The body of ``POST /v1/grasp`` (and of every endpoint that takes the same request): multipart or JSON.
 
     Depth is ``None`` where the request left it out; ``top_k`` is ``default_top_k`` where it did.
+    The body is read whole first (``max_body_bytes`` and the body budget bound it as it arrives).
+    ``metrics`` gets the ``receive`` and ``parse`` stages.
     """
-    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    content_type = request.headers.get("content-type", "")
+    ctype = content_type.split(";")[0].strip().lower()
+    if ctype not in ("multipart/form-data", "application/json"):
+        raise UnsupportedMediaType(
+            f"content type {ctype or '(none)'!r} is not supported; send multipart/form-data or application/json"
+        )
+    t0 = time.perf_counter()
+    body = await request.body()
+    t1 = time.perf_counter()
     if ctype == "multipart/form-data":
-        return await _parse_form(request, default_top_k)
-    if ctype == "application/json":
-        body = await request.body()
-        return await run_blocking(parse_json_body, body, default_top_k)  # type: ignore[no-any-return]
-    raise UnsupportedMediaType(
-        f"content type {ctype or '(none)'!r} is not supported; send multipart/form-data or application/json"
-    )
+        # One pass of find() over the bytes (about 0.3 ms for 1.6 MB): cheaper here than a hand-off.
+        req = parse_form_body(body, content_type, default_top_k)
+    else:
+        req = await run_blocking(parse_json_body, body, default_top_k)
+    if metrics is not None:
+        metrics.observe_stages({"receive": t1 - t0, "parse": time.perf_counter() - t1})
+    return req  # type: ignore[no-any-return]

@@ -43,11 +43,12 @@ from service.preprocess import (
     CropBox,
     ImageDecodeError,
     ImageTooLargeError,
-    as_depth,
+    StoredDepth,
     as_rgb,
-    decode_depth,
     decode_rgb,
+    decode_stored_depth,
     preprocess,
+    stored_depth,
 )
 from service.runtime import ModelLoadError, OnnxRuntime, Outputs, Runtime
 from service.settings import Settings
@@ -135,28 +136,37 @@ def decode_images(
     ``depth=None`` (none sent) gives an all-zero depth of the RGB's size: preprocessing turns it into
     an empty depth channel. A depth that was sent must hold at least one valid pixel.
     """
+    rgb_a, depth_s = decode_stored(rgb, depth, depth_scale, max_pixels)
+    return rgb_a, depth_s.metres() if isinstance(depth_s, StoredDepth) else depth_s
+
+
+def decode_stored(
+    rgb: ImageIn, depth: ImageIn | None, depth_scale: float | None = None, max_pixels: int = 4096 * 4096
+) -> tuple[U8, StoredDepth | F32]:
+    """As :func:`decode_images`, but a depth that was sent stays as stored (:class:`StoredDepth`): :func:`prepare`
+    converts only the pixels the network sees, with the same result."""
     try:
         rgb_a = decode_rgb(rgb, max_pixels) if isinstance(rgb, bytes) else as_rgb(rgb, max_pixels)
         if depth is None:
             return rgb_a, np.zeros(rgb_a.shape[:2], np.float32)
         if isinstance(depth, bytes):
-            depth_a = decode_depth(depth, depth_scale, max_pixels)
+            depth_s = decode_stored_depth(depth, depth_scale, max_pixels)
         else:
-            depth_a = as_depth(depth, depth_scale, max_pixels)
+            depth_s = stored_depth(depth, depth_scale, max_pixels)
     except ImageTooLargeError as exc:
         raise TooLarge(str(exc)) from None
     except ImageDecodeError as exc:
         raise BadInput(str(exc)) from None
     except cv2.error:  # a codec that throws instead of returning None on corrupt data
         raise BadInput("rgb or depth: corrupt image data") from None
-    if rgb_a.shape[:2] != depth_a.shape[:2]:
-        raise BadInput(f"rgb is {rgb_a.shape[1]}x{rgb_a.shape[0]} but depth is {depth_a.shape[1]}x{depth_a.shape[0]}")
-    if not depth_a.any():
+    if rgb_a.shape[:2] != depth_s.shape[:2]:
+        raise BadInput(f"rgb is {rgb_a.shape[1]}x{rgb_a.shape[0]} but depth is {depth_s.shape[1]}x{depth_s.shape[0]}")
+    if not depth_s.any_valid():
         raise BadInput("depth has no valid pixel (all zero, negative or NaN)")
-    return rgb_a, depth_a
+    return rgb_a, depth_s
 
 
-def prepare(rgb: U8, depth: F32, card: ModelCard) -> tuple[F32, CropBox]:
+def prepare(rgb: U8, depth: F32 | StoredDepth, card: ModelCard) -> tuple[F32, CropBox]:
     """Decoded RGB-D -> ``(C, S, S)`` float32 network input and its crop (the card's preprocessing)."""
     return preprocess(rgb, depth, card.spec())
 
@@ -261,9 +271,11 @@ class _Ranked:
 class _Prepared:
     tensor: F32
     box: CropBox
-    depth: F32
+    depth: StoredDepth | F32
     decode_s: float
     preprocess_s: float
+    started: float  # perf_counter() when the pool thread took it up, and when it handed it back
+    finished: float = 0.0
     rgb: U8 | None = None  # kept for the caller (Detector.detect keep_image)
     result: BatchResult | None = None  # set when the model already ran inline (see MicroBatcher.try_inline)
     ranked: _Ranked | None = None  # and then its grasps too, in the same thread
@@ -314,6 +326,7 @@ class Detector:
             metrics=self.metrics,
             upstream=lambda: self._upstream,
             stall_s=settings.inference_stall_s,
+            lanes=settings.inference_lanes,
         )
         self._ready = asyncio.Event()
         self.warmup_error: BaseException | None = None
@@ -352,6 +365,8 @@ class Detector:
                 for n in sorted({1, self.settings.max_batch_size}):
                     x = np.zeros((n, s.channels, s.input_size, s.input_size), np.float32)
                     await loop.run_in_executor(None, new.predict, x)
+                if (alone := getattr(new, "predict_alone", None)) is not None:
+                    await loop.run_in_executor(None, alone, np.zeros((1, *x.shape[1:]), np.float32))
             except ModelLoadError as exc:
                 log.error("reload failed, still serving %s %s: %s", self.card.name, self.card.version, exc)
                 raise ReloadFailed(f"reload failed, still serving the previous model: {exc}") from None
@@ -388,6 +403,8 @@ class Detector:
             for n in sizes:
                 x = np.zeros((n, s.channels, s.input_size, s.input_size), np.float32)
                 await loop.run_in_executor(self._pool, self.runtime.predict, x)
+            if (alone := getattr(self.runtime, "predict_alone", None)) is not None:
+                await loop.run_in_executor(self._pool, alone, np.zeros((1, *x.shape[1:]), np.float32))
         except Exception as exc:
             # Readiness stays false; without this line nothing would say why.
             self.warmup_error = exc
@@ -491,17 +508,18 @@ class Detector:
             # Waited too long for a decode thread: decoding now would only spend CPU that fresh requests need.
             raise DeadlineExceeded("the request deadline passed before decoding")
         t0 = time.perf_counter()
-        rgb_a, depth_a = decode_images(rgb, depth, opts.depth_scale, self.settings.max_image_pixels)
+        rgb_a, depth_a = decode_stored(rgb, depth, opts.depth_scale, self.settings.max_image_pixels)
         t1 = time.perf_counter()
         tensor, box = preprocess(rgb_a, depth_a, rt.spec)
         t2 = time.perf_counter()
-        prep = _Prepared(tensor, box, depth_a, t1 - t0, t2 - t1, rgb=rgb_a if keep_image else None)
-        # Alone in the pipeline (no other request decoding, none queued): nothing to batch with, so
-        # run the model here rather than hand over to the batcher's thread and back.
-        if self._upstream <= 1:
-            prep.result = self.batcher.try_inline(tensor, deadline, rt.predict)
+        prep = _Prepared(tensor, box, depth_a, t1 - t0, t2 - t1, started=t0, rgb=rgb_a if keep_image else None)
+        # No more requests in the pipeline than lanes (and none queued: try_inline checks): nothing to batch
+        # with, so run the model here rather than hand over to the batcher's thread and back.
+        if self._upstream <= self.batcher.lanes:
+            prep.result = self.batcher.try_inline(tensor, deadline, rt.predict, getattr(rt, "predict_alone", None))
             if prep.result is not None:
                 prep.ranked = self._rank(prep.result, prep, opts, rt, depth is not None)
+        prep.finished = time.perf_counter()
         return prep
 
     @staticmethod
@@ -512,7 +530,12 @@ class Detector:
         poses: list[Pose | None] | None = None
         if opts.camera is not None:
             # Without depth there is nothing to back-project: every pose is null, not a guess.
-            poses = grasp_poses(params, prep.depth, opts.camera, opts.frame_id) if depth_used else [None] * len(params)
+            if depth_used:
+                d = prep.depth
+                metres = d.metres() if isinstance(d, StoredDepth) else d
+                poses = grasp_poses(params, metres, opts.camera, opts.frame_id)
+            else:
+                poses = [None] * len(params)
         return _Ranked(params, scores, cats, poses, time.perf_counter() - t0)
 
     async def detect(
@@ -551,10 +574,15 @@ class Detector:
             prep = await self._on_pool("_upstream", deadline, self._prepare, rgb, depth, opts, deadline, rt, keep_image)
         except TimeoutError:
             raise DeadlineExceeded("the request deadline passed before decoding and inference finished") from None
+        t_back = time.perf_counter()
+        # Thread hand-offs: waiting for a pool thread, and for the event loop to take the result back.
+        handoff = (prep.started - t_start) + (t_back - prep.finished)
         res = prep.result or await self.batcher.submit(prep.tensor, deadline, rt.predict)
         ranked = prep.ranked
         if ranked is None:
+            t_post = time.perf_counter()
             ranked = await loop.run_in_executor(self._post_pool, self._rank, res, prep, opts, rt, depth_used)
+            handoff += time.perf_counter() - t_post - ranked.seconds
         t_end = time.perf_counter()
         timing_s = {
             "decode": prep.decode_s,
@@ -562,6 +590,7 @@ class Detector:
             "queue_wait": res.queue_s,
             "inference": res.inference_s,
             "postprocess": ranked.seconds,
+            "handoff": handoff,
         }
         self.metrics.observe_stages(timing_s)
         timing_ms = {k: round(v * 1000.0, 3) for k, v in timing_s.items()}
