@@ -55,6 +55,19 @@ class _Ordered(nn.Module):
         return tuple(out[n] for n in self.names)
 
 
+def strip_source_metadata(proto: onnx.ModelProto) -> None:
+    """Drop the exporter's per-node provenance (stack traces, FX node names, module paths, doc strings):
+    it names files of the machine that exported, and a model file travels."""
+    graphs = [proto.graph, *(f for f in proto.functions)]
+    for g in graphs:
+        if hasattr(g, "metadata_props"):
+            del g.metadata_props[:]
+        for node in getattr(g, "node", []):
+            del node.metadata_props[:]
+            node.doc_string = ""
+    proto.doc_string = ""
+
+
 def export_onnx(
     model: nn.Module, channels: int, input_size: int, path: str | Path, opset: int = DEFAULT_OPSET
 ) -> OnnxInfo:
@@ -91,6 +104,7 @@ def export_onnx(
     if program is None:
         raise ExportError("torch.onnx.export returned no program")
     proto = program.model_proto
+    strip_source_metadata(proto)
     proto.producer_name = "grasp-export"
     onnx.save_model(proto, str(path), save_as_external_data=False)
     try:

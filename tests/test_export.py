@@ -116,6 +116,12 @@ def test_card_fields(exported: Path, checkpoint: Path) -> None:
     assert card.parity["fp32_vs_torch"]["images"] == 32
 
 
+def test_onnx_file_holds_no_path_of_this_machine(exported: Path, exported_int8: Path) -> None:
+    for f in (exported, exported_int8):
+        data = f.read_bytes()
+        assert str(REPO.parent).encode() not in data and b"stack_trace" not in data
+
+
 def test_onnx_graph_has_dynamic_batch_and_checks(exported: Path) -> None:
     model = onnx.load(str(exported))
     onnx.checker.check_model(model, full_check=True)
