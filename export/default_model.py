@@ -46,20 +46,13 @@ def _progress(msg: str) -> None:
     print(f"[default-model {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def _epochs_done(ckpt: Path) -> int:
-    if not ckpt.is_file():
-        return 0
-    from training.models import read_checkpoint
-
-    return int(read_checkpoint(ckpt)["epoch"])
-
-
 def _train(out: Path, argv: list[str], epochs: int) -> Path:
     """One ``grasp-train`` run into ``out``, skipped when complete, resumed when cut short."""
+    from training.models import completed_epochs
     from training.train import get_args_parser, main
 
     last = out / "last.pt"
-    done = _epochs_done(last)
+    done = completed_epochs(last)
     if done >= epochs:
         _progress(f"{out.name}: complete ({done} epochs), skipped")
         return last

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import hashlib
 import json
 import shutil
 import sys
@@ -36,14 +35,9 @@ from export.quantize import CALIBRATION_METHODS, quantize_int8
 from service.card import ModelCard, OnnxInfo, card_path_for, save_card
 from service.preprocess import PreprocessSpec
 from training.data.records import DatasetError
+from training.models import sha256_of
 
-
-def sha256_of(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+__all__ = ["export_checkpoint", "sha256_of"]
 
 
 def jsonable(value: Any) -> Any:

@@ -44,7 +44,16 @@ from training.evaluation import evaluate
 from training.features import FeatureCache, cache_features, feature_batches
 from training.loop import TrainConfig, fit, train_one_epoch
 from training.losses import LossWeights
-from training.models import BACKBONES, GraspNet, ModelConfig, build_head, build_model, load_checkpoint
+from training.models import (
+    BACKBONES,
+    GraspNet,
+    ModelConfig,
+    build_head,
+    build_model,
+    completed_epochs,
+    load_checkpoint,
+    sha256_of,
+)
 from training.optim import OPTIMIZERS, freeze, make_optimizer, make_scheduler, set_threads
 from training.precision import PRECISIONS
 from training.views import GraspViews, categories_of, collate, load_samples
@@ -368,11 +377,7 @@ def weights_sha256() -> str:
     """Checksum of the ImageNet weights file the pretrained backbone loads."""
     from training.models.efficientnet import weights_path
 
-    h = hashlib.sha256()
-    with open(weights_path(), "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    return sha256_of(weights_path())
 
 
 def evaluate_fold(
@@ -381,12 +386,6 @@ def evaluate_fold(
     """The rectangle metric on a fold's test-time views, with depth or as an RGB-only camera sees them."""
     views = GraspViews(samples, mcfg.preprocess_spec(), categories, False, depth=depth)
     return evaluate(model, DataLoader(views, batch_size=16, collate_fn=collate), mcfg.head, mcfg.input_size, categories)
-
-
-def _completed_epochs(ckpt: Path) -> int:
-    from training.models import read_checkpoint
-
-    return int(read_checkpoint(ckpt)["epoch"]) if ckpt.is_file() else 0
 
 
 def run_finetune(
@@ -406,7 +405,7 @@ def run_finetune(
                 train_records = [records[i] for i in tr] + list(extra)
                 test_records = [records[i] for i in te]
                 fold_cats = categories if kind.classify else []
-                if _completed_epochs(out / "last.pt") < cfg.epochs:
+                if completed_epochs(out / "last.pt") < cfg.epochs:
                     fit(mcfg, cfg.train_config(out), train_records, test_records, fold_cats)
                 else:  # a fold finished by an earlier, interrupted run of the same command
                     print(

@@ -10,6 +10,7 @@ cached backbone features).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -156,6 +157,20 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     return ckpt
 
 
+def completed_epochs(path: str | Path) -> int:
+    """Epochs a checkpoint file records as done; 0 where there is no file yet."""
+    return int(read_checkpoint(path)["epoch"]) if Path(path).is_file() else 0
+
+
+def sha256_of(path: str | Path) -> str:
+    """Hex SHA-256 of a file (a model, a weights file), read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def load_checkpoint(path: str | Path) -> tuple[GraspNet, dict[str, Any]]:
     """Rebuild the model from the checkpoint's own config (no weights file needed), load it, ``.eval()``."""
     ckpt = read_checkpoint(path)
@@ -172,7 +187,9 @@ __all__ = [
     "ModelConfig",
     "build_head",
     "build_model",
+    "completed_epochs",
     "load_checkpoint",
     "read_checkpoint",
     "save_checkpoint",
+    "sha256_of",
 ]
