@@ -12,8 +12,10 @@ resumable (a stage whose output is complete is skipped; a stage cut short resume
    on the training side). Written to ``WORK/cv-cornell/cv.json`` and ``WORK/cv-jacquard/cv.json``.
 3. ``final``: the same fine-tuning on every image of ``cornell/`` and ``jacquard/``.
 4. ``export``: fp32 ONNX + card (depth optional, the cross-validation results), int8 calibrated on the
-   final model's training images; the int8 model is bundled only with ``--precision int8`` or when
-   ``--int8-cv`` measured it within one point of fp32 on the object-wise folds.
+   final model's training images. ``--precision auto`` (the default) bundles int8 only where the int8
+   cross-validation (:mod:`export.int8_cv`, run by ``--int8-cv`` after the object-wise Cornell folds,
+   each fold's int8 calibrated on that fold's training images) lost at most one point against fp32,
+   with depth and without; else fp32.
 
 ``--until STAGE`` stops after that stage (e.g. ``pretrain``).
 """
@@ -31,15 +33,16 @@ from pathlib import Path
 from typing import Any
 
 from export.exporter import export_checkpoint, sha256_of
+from export.int8_cv import INT8_MAX_LOSS
 from export.onnx_export import ExportError
 from service.card import card_path_for, load_card, save_card
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = Path("..") / "shared" / "data"  # relative to the repository: cards never hold this machine's paths
 PRECISIONS = ("fp32", "int8")
+PRECISION_CHOICES = ("auto", *PRECISIONS)
 STAGES = ("pretrain", "cv", "final", "export")
 CV_RUNS = ("cornell-object", "jacquard-object", "cornell-image")
-INT8_MAX_LOSS = 0.01
 
 
 def _progress(msg: str) -> None:
@@ -128,6 +131,15 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
             _progress(f"stage 2: cross-validation {name} -> {out}")
             argv = [*runs[name], *cv_common, "--out", str(out)]
             cv_reports[name] = cv_main(cv_parser().parse_args(argv), command=shlex.join(["grasp-cv", *argv]))
+    int8_cv_path = work / "cv-cornell-object" / "int8_cv.json"
+    if a.int8_cv:
+        from export import int8_cv
+
+        if not (work / "cv-cornell-object" / "cv.json").is_file():
+            raise SystemExit("--int8-cv needs the object-wise Cornell cross-validation: add --cv")
+        _progress(f"stage 2: int8 against fp32 on the object-wise Cornell folds -> {int8_cv_path}")
+        rep = int8_cv.run(work / "cv-cornell-object", command="make default-model --int8-cv")
+        int8_cv_path.write_text(json.dumps(rep, indent=2) + "\n")
     for name in CV_RUNS:  # cross-validations run earlier into the same work folder go on the card too
         f = work / f"cv-{name}" / "cv.json"
         if name not in cv_reports and f.is_file():
@@ -168,9 +180,12 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
             _progress(f"int8 export failed its check, fp32 only: {exc}")
             continue
         candidates[precision] = out
-    if a.precision not in candidates:
-        raise SystemExit(f"--precision {a.precision}: that export failed (see above)")
+    int8_report = json.loads(int8_cv_path.read_text()) if int8_cv_path.is_file() else None
     chosen = a.precision
+    if chosen == "auto":
+        chosen = choose_precision(int8_report, "int8" in candidates)
+    if chosen not in candidates:
+        raise SystemExit(f"--precision {a.precision}: that export failed (see above)")
     src = candidates[chosen]
     dest_dir = Path(a.out)
     dest_dir.mkdir(parents=True, exist_ok=True)
@@ -184,11 +199,33 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
         "wall_seconds": round(time.perf_counter() - t0, 1),
     }
     card.evaluation = {**card.evaluation, "bundled_precision": chosen}
+    if int8_report is not None:
+        card.evaluation["int8_cross_validation"] = {
+            k: int8_report["object"][k]
+            for k in ("fp32", "int8", "fp32_no_depth", "int8_no_depth", "int8_loss", "int8_loss_no_depth",
+                      "int8_within_bound")
+            if k in int8_report["object"]
+        }  # fmt: skip
     save_card(card, card_path_for(dest))
     _progress(f"bundled {chosen}: {dest} ({dest.stat().st_size / 1e6:.1f} MB)")
     summary = {"out": str(dest), "precision": chosen, "cross_validation": cross_validation}
     print(json.dumps(summary, indent=2))
     return summary
+
+
+def choose_precision(int8_report: dict[str, Any] | None, int8_exported: bool) -> str:
+    """``--precision auto``: int8 where it exported and its cross-validation lost at most
+    :data:`~export.int8_cv.INT8_MAX_LOSS` with depth and without, else fp32 (saying why)."""
+    if int8_report is None:
+        _progress("int8 not cross-validated (run with --cv --int8-cv): bundling fp32")
+        return "fp32"
+    obj = int8_report["object"]
+    losses = ", ".join(f"{k} {100 * v:+.1f} points" for k, v in obj.items() if k.startswith("int8_loss"))
+    if obj["int8_within_bound"] and int8_exported:
+        _progress(f"int8 cross-validated within {INT8_MAX_LOSS:.0%} of fp32 ({losses}): bundling int8")
+        return "int8"
+    _progress(f"int8 loses more than {INT8_MAX_LOSS:.0%} against fp32 ({losses}) or failed export: bundling fp32")
+    return "fp32"
 
 
 def _cv_summary(report: dict[str, Any]) -> dict[str, Any]:
@@ -220,7 +257,13 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--cornell-folds", type=int, default=5)
     p.add_argument("--jacquard-folds", type=int, default=7, help="Jacquard's 7 sample objects: one fold each")
     p.add_argument("--until", default="export", choices=STAGES, help="stop after this stage")
-    p.add_argument("--precision", default="fp32", choices=PRECISIONS, help="the bundled model's precision")
+    p.add_argument(
+        "--precision",
+        default="auto",
+        choices=PRECISION_CHOICES,
+        help="the bundled model's precision; auto: int8 when its cross-validation (--int8-cv) lost at most 1 point",
+    )
+    p.add_argument("--int8-cv", action="store_true", help="int8 against fp32 on the object-wise Cornell folds")
     p.add_argument("--layout", default="rgd", choices=("rgd", "rgbd"))
     p.add_argument("--normalization", default="tflite", choices=("imagenet", "tflite"))
     p.add_argument("--pretrain-epochs", type=int, default=6)

@@ -150,6 +150,32 @@ def _representatives(idx: npt.NDArray[np.intp], lab: npt.NDArray[np.intp], width
     return np.sort(np.asarray(reps, dtype=np.intp))
 
 
+def _window_max(q: FloatArray, r: int) -> FloatArray:
+    """Maximum over each pixel's ``(2r+1) x (2r+1)`` neighbourhood (``-inf`` outside the map), separably:
+    ``4r`` elementwise maxima instead of a ``(2r+1)^2`` window reduction."""
+    h, w = q.shape
+    padded = np.pad(q, r, constant_values=-np.inf)
+    rows = padded[:, :w].copy()
+    for d in range(1, 2 * r + 1):
+        np.maximum(rows, padded[:, d : d + w], out=rows)
+    out = rows[:h].copy()
+    for d in range(1, 2 * r + 1):
+        np.maximum(out, rows[d : d + h], out=out)
+    return out
+
+
+def _has_equal_neighbour(q: FloatArray, cand: npt.NDArray[np.bool_]) -> bool:
+    """Whether any candidate pixel has an 8-neighbour of exactly its value (a plateau to resolve)."""
+    rows, cols = np.nonzero(cand)
+    h, w = q.shape
+    for di, dj in _NEIGHBOURS:
+        ri, cj = rows + di, cols + dj
+        inside = (ri >= 0) & (ri < h) & (cj >= 0) & (cj < w)
+        if (q[ri[inside], cj[inside]] == q[rows[inside], cols[inside]]).any():
+            return True
+    return False
+
+
 def dense_peaks(
     quality: npt.ArrayLike,
     nms_radius: int = DENSE_NMS_RADIUS,
@@ -173,20 +199,21 @@ def dense_peaks(
     valid = np.isfinite(q)
     q[~valid] = -np.inf
     r = int(nms_radius)
-    padded = np.pad(q, r, constant_values=-np.inf)
-    local_max = np.lib.stride_tricks.sliding_window_view(padded, (2 * r + 1, 2 * r + 1)).max(axis=(-2, -1))
-    is_max = valid & (q >= local_max)
+    is_max = valid & (q >= _window_max(q, r))
     cand = is_max & (q >= min_quality)
     if not cand.any():
         return np.zeros((0, 2), dtype=np.intp)
-    labels = _plateau_labels(q, valid)
-    # A plateau is a peak only as a whole: one with any pixel that sees a higher value (a shoulder, or
-    # the flat background around a peak) is none, however far from that value its other pixels lie.
-    cand &= ~np.isin(labels, labels[valid & ~is_max])
-    if not cand.any():
-        return np.zeros((0, 2), dtype=np.intp)
-    idx = np.flatnonzero(cand)
-    idx = _representatives(idx, labels.reshape(-1)[idx], q.shape[1])
+    if _has_equal_neighbour(q, cand):
+        labels = _plateau_labels(q, valid)
+        # A plateau is a peak only as a whole: one with any pixel that sees a higher value (a shoulder, or
+        # the flat background around a peak) is none, however far from that value its other pixels lie.
+        cand &= ~np.isin(labels, labels[valid & ~is_max])
+        if not cand.any():
+            return np.zeros((0, 2), dtype=np.intp)
+        idx = np.flatnonzero(cand)
+        idx = _representatives(idx, labels.reshape(-1)[idx], q.shape[1])
+    else:  # every candidate is a plateau of its own (the usual case of a trained map): nothing to merge
+        idx = np.flatnonzero(cand)
     order = idx[np.argsort(-q.reshape(-1)[idx], kind="stable")]  # stable over raster order: ties by raster
     rows, cols = np.divmod(order, q.shape[1])
     kept: list[int] = []

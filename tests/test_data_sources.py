@@ -40,3 +40,16 @@ def test_bad_specs(tmp_path: Path) -> None:
         parse_source("synthetic:many")
     with pytest.raises(DatasetError, match="neither the Cornell layout"):
         detect_layout(tmp_path)
+
+
+def test_a_count_takes_an_even_spread_of_the_records(cornell_root: Path, jacquard_root: Path) -> None:
+    full = parse_source(f"cornell:{cornell_root}")
+    part = parse_source(f"cornell[10]:{cornell_root}")
+    assert len(part) == 10 and part[0] == full[0]
+    positions = [full.index(r) for r in part]
+    assert positions == sorted(positions) and positions[-1] >= 60  # spread to the end, in order, no repeats
+    assert len(set(positions)) == 10
+    assert parse_source(f"jacquard[100]:{jacquard_root}") == parse_source(f"jacquard:{jacquard_root}")  # 33 < 100
+    for bad in (f"cornell[0]:{cornell_root}", f"synthetic[2]:{cornell_root}"):
+        with pytest.raises(ValueError, match="bad data spec"):
+            parse_source(bad)

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from service.decode import HEADS, decode_grasps, dense_peaks
 from service.geometry import encode_angle
@@ -174,3 +177,16 @@ def test_a_normal_map_always_yields_its_global_maximum() -> None:
     rc = (params[:, [1, 0]] + 0.5) / 4 - 0.5
     d = np.hypot(*(rc[:, None, :] - rc[None, :, :]).transpose(2, 0, 1))
     assert d[~np.eye(len(rc), dtype=bool)].min() > 2
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    hnp.arrays(np.float64, hnp.array_shapes(min_dims=2, max_dims=2, min_side=1, max_side=9), elements=st.floats(0, 1)),
+    st.integers(0, 3),
+)
+def test_separable_window_max_is_the_window_max(q: np.ndarray, r: int) -> None:
+    from service.decode import _window_max
+
+    padded = np.pad(q, r, constant_values=-np.inf)
+    direct = np.lib.stride_tricks.sliding_window_view(padded, (2 * r + 1, 2 * r + 1)).max(axis=(-2, -1))
+    assert np.array_equal(_window_max(q, r), direct)

@@ -187,3 +187,22 @@ def test_dense_head_overfits_four_images(records4: list[GraspRecord]) -> None:
     ev = evaluate(model, [batch], "dense", 96, [])
     assert ev["images"] == 4
     assert ev["correct"] == [True] * 4, ev
+
+
+def test_init_moves_the_encoder_across_grasp_heads(tmp_path: Path) -> None:
+    from training.loop import init_from
+
+    src = build_model(tiny_alexnet("multigrasp"))
+    path = tmp_path / "src.pt"
+    torch.save({"model": src.state_dict(), "config": src.cfg.to_dict()}, path)
+    dst = build_model(tiny_alexnet("direct"))
+    before = {k: v.clone() for k, v in dst.state_dict().items()}
+    init_from(dst, str(path))
+    after, theirs = dst.state_dict(), src.state_dict()
+    encoder = [k for k in after if k.startswith("backbone.")]
+    assert encoder and all(torch.equal(after[k], theirs[k]) for k in encoder)
+    # The direct head has no counterpart there: it keeps its own fresh weights.
+    assert all(torch.equal(after[k], before[k]) for k in after if k.startswith("head."))
+    other = build_model(tiny_alexnet("direct", size=96))
+    with pytest.raises(SystemExit, match="encoder differs from this run's in \\['input_size'\\]"):
+        init_from(other, str(path))

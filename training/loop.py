@@ -200,13 +200,31 @@ def make_checkpoint(
     }
 
 
+#: config entries an encoder's weights depend on: they must match for ``--init`` to move the encoder across heads
+ENCODER_KEYS = ("backbone", "input_size", "layout", "normalization", "alexnet_width", "lrn")
+
+
 def init_from(model: GraspNet, path: str) -> None:
-    """Start ``model`` from the weights of checkpoint ``path``, whose network must be the same but for the
-    class head: a model pretrained without categories can be fine-tuned with them (that head starts fresh)."""
+    """Start ``model`` from the weights of checkpoint ``path``.
+
+    The same network but for the class head: every weight but that head (a model pretrained without
+    categories can be fine-tuned with them; that head starts fresh). A network with another grasp head
+    (e.g. a paper model started from the dense model's pretraining): the encoder alone, the heads fresh.
+    """
     init = read_checkpoint(path)
     ignore = {"pretrained", "num_classes"}
     mine = {k: v for k, v in model.cfg.to_dict().items() if k not in ignore}
     theirs = {k: v for k, v in init["config"].items() if k not in ignore}
+    if mine.get("head") != theirs.get("head"):
+        diff = sorted(k for k in ENCODER_KEYS if mine.get(k) != theirs.get(k))
+        if diff:
+            raise SystemExit(f"--init {path}: its encoder differs from this run's in {diff}")
+        state = {k: v for k, v in init["model"].items() if k.startswith("backbone.")}
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        if unexpected or any(k.startswith("backbone.") for k in missing):
+            raise SystemExit(f"--init {path}: encoder weights do not fit (missing {missing}, unexpected {unexpected})")
+        print(f"--init {path}: encoder only ({theirs.get('head')} head there, {mine.get('head')} here)", flush=True)
+        return
     if mine != theirs:
         diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
         raise SystemExit(f"--init {path}: its model config differs from this run's in {diff}")

@@ -9,11 +9,16 @@ A spec is one of
   default), generated once into a cache folder (``$GRASP_CACHE_DIR``, else
   ``~/.cache/grasp-detect``) and reused; the same ``N`` and seed give the same files;
 * a bare ``PATH``: the layout is detected (:func:`discover`).
+
+``KIND[N]:PATH`` (e.g. ``crops[560]:PATH``) takes ``N`` of that layout's records, spread evenly over
+its sorted list, so every folder (and with ``crops``, nearly every scene) is represented: a
+fine-tuning run can replay part of the pretraining data at a fraction of its cost.
 """
 
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -77,9 +82,26 @@ def synthetic_root(n: int, seed: int = 0, cache_dir: str | Path | None = None) -
     return out
 
 
+_SUBSET = re.compile(r"^(cornell|jacquard|crops)\[(\d+)\]$")
+
+
+def evenly_spread(records: list[GraspRecord], n: int) -> list[GraspRecord]:
+    """``n`` of ``records`` at evenly spaced positions, in their order (all of them when ``n >= len``)."""
+    if n >= len(records):
+        return list(records)
+    step = len(records) / n
+    return [records[int(i * step)] for i in range(n)]
+
+
 def parse_source(spec: str, cache_dir: str | Path | None = None) -> list[GraspRecord]:
     """One data spec (module docstring) -> its records."""
     kind, sep, rest = spec.partition(":")
+    subset = _SUBSET.match(kind) if sep else None
+    if subset:
+        n = int(subset.group(2))
+        if n < 1:
+            raise ValueError(f"bad data spec {spec!r}: the count in {kind!r} must be at least 1")
+        return evenly_spread(parse_source(f"{subset.group(1)}:{rest}", cache_dir), n)
     if sep and kind in KINDS:
         if kind == "cornell":
             return find_cornell(rest)
@@ -100,7 +122,8 @@ def parse_source(spec: str, cache_dir: str | Path | None = None) -> list[GraspRe
         return discover(spec)
     raise ValueError(
         f"bad data spec {spec!r}: expected one of {', '.join(k + ':...' for k in KINDS)} "
-        "(cornell:PATH, jacquard:PATH, crops:PATH, synthetic:N[:SEED]) or an existing folder"
+        "(cornell:PATH, jacquard:PATH, crops:PATH, synthetic:N[:SEED], a count as in crops[560]:PATH) "
+        "or an existing folder"
     )
 
 

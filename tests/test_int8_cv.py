@@ -1,0 +1,72 @@
+"""int8 cross-validation on a real (tiny) fine-tuned grasp-cv run: calibration never sees a test fold."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from export.int8_cv import INT8_MAX_LOSS, fold_records
+from export.int8_cv import get_args_parser as int8_parser
+from export.int8_cv import main as int8_main
+from service.card import load_card
+from training.cv import get_args_parser as cv_parser
+from training.cv import main as cv_main
+
+
+@pytest.fixture(scope="module")
+def finetuned_cv(cornell_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("cv")
+    synth = out / "synth"
+    from training.data.synthetic import generate
+
+    generate(synth, n=2, seed=3, progress=False)
+    args = cv_parser().parse_args(
+        ["--data", f"cornell:{cornell_root}", "--extra", f"cornell:{synth}", "--mode", "finetune",
+         "--models", "alexnet/direct", "--alexnet-width", "0.25", "--fc-sizes", "32", "32", "--input-size", "64",
+         "--split", "object", "--folds", "2", "--epochs", "1", "--views", "1", "--batch-size", "16",
+         "--depth-dropout", "0.5", "--out", str(out / "run"), "--no-progress"]
+    )  # fmt: skip
+    cv_main(args)
+    return out / "run"
+
+
+def test_int8_cv_scores_every_fold_with_training_only_calibration(finetuned_cv: Path) -> None:
+    saved = json.loads((finetuned_cv / "cv.json").read_text())
+    folds = saved["results"]["alexnet/direct"]["object"]["folds"]
+    for fold in folds:
+        train, test = fold_records(saved, fold)
+        # The fold's own test images are never calibration candidates; the extra images always are.
+        # (by file: the synthetic extra images reuse Cornell's image ids)
+        assert not {r.rgb_path for r in train} & {r.rgb_path for r in test}
+        assert sorted(r.image_id for r in test) == sorted(fold["test_ids"])
+        assert len(train) + len(test) == 68 + 2
+        assert sum(Path(r.rgb_path).is_relative_to(finetuned_cv.parent / "synth") for r in train) == 2
+
+    report = int8_main(int8_parser().parse_args(["--cv", str(finetuned_cv), "--calib-images", "8"]))
+    assert json.loads((finetuned_cv / "int8_cv.json").read_text()) == report
+    s = report["object"]
+    assert [f["fold"] for f in s["folds"]] == [0, 1]
+    for key in ("fp32", "int8", "fp32_no_depth", "int8_no_depth"):  # the card says depth is optional
+        assert s[key]["images"] == 68
+        assert s[key]["correct"] == sum(sum(f[key]["correct_per_image"]) for f in s["folds"])
+    assert s["int8_loss"] == pytest.approx(s["fp32"]["grasp_accuracy"] - s["int8"]["grasp_accuracy"])
+    assert s["int8_within_bound"] == (max(s["int8_loss"], s["int8_loss_no_depth"]) <= INT8_MAX_LOSS)
+    assert all(f["calibration_images"] == 8 for f in s["folds"])  # 4 images, each with and without depth
+    fold_dir = finetuned_cv / "alexnet_direct" / "object" / "fold0" / "onnx"
+    assert load_card(fold_dir / "int8.onnx").onnx.precision == "int8"
+    assert load_card(fold_dir / "fp32.onnx").onnx.precision == "fp32"
+
+
+def test_auto_precision_bundles_int8_only_within_a_point() -> None:
+    from export.default_model import choose_precision
+
+    def report(loss: float, loss_no_depth: float) -> dict[str, object]:
+        worst = max(loss, loss_no_depth)
+        return {"object": {"int8_loss": loss, "int8_loss_no_depth": loss_no_depth, "int8_within_bound": worst <= 0.01}}
+
+    assert choose_precision(report(0.0, 0.01), int8_exported=True) == "int8"
+    assert choose_precision(report(0.0, 0.015), int8_exported=True) == "fp32"
+    assert choose_precision(report(-0.02, 0.0), int8_exported=False) == "fp32"  # the int8 export failed its check
+    assert choose_precision(None, int8_exported=True) == "fp32"  # never cross-validated
