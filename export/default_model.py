@@ -36,6 +36,8 @@ from export.exporter import export_checkpoint, sha256_of
 from export.int8_cv import INT8_MAX_LOSS
 from export.onnx_export import ExportError
 from service.card import card_path_for, load_card, save_card
+from training.models import completed_epochs
+from training.soup import soup_checkpoints
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = Path("..") / "shared" / "data"  # relative to the repository: cards never hold this machine's paths
@@ -106,7 +108,7 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
 
         cv_common = [
             "--mode", "finetune", "--epochs", str(a.finetune_epochs),
-            "--eval-no-depth", *[x for x in common if x not in ("--head", "dense")], *finetune,
+            "--eval-no-depth", "--soup", str(a.soup), *[x for x in common if x not in ("--head", "dense")], *finetune,
         ]  # fmt: skip
         # Cornell's objects.csv has categories: the bundled model's class head is cross-validated with them.
         cornell_cv = ["--data", cornell, "--extra", jacquard, "--folds", str(a.cornell_folds), "--models", "dense+cls"]
@@ -122,7 +124,7 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
                 "--folds",
                 str(a.jacquard_folds),
                 "--models",
-                "dense",
+                "dense+cls",  # the bundled model's own head: its class head trains on the Cornell images here
             ],
             "cornell-image": [*cornell_cv, "--split", "image"],
         }  # object-wise first: unseen objects are what the model is judged by
@@ -148,11 +150,17 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
     if a.until == "cv":
         return {"cv": {k: _cv_summary(r) for k, r in cv_reports.items()}}
     _progress("stage 3: final fine-tuning on every Cornell and Jacquard image")
-    final = _train(
-        work / "final",
-        ["--data", cornell, jacquard, "--val-fraction", "0", "--validate", "last", "--classify", *common, *finetune],
-        a.finetune_epochs,
-    )
+    final_args = ["--data", cornell, jacquard, "--val-fraction", "0", "--validate", "last", "--classify", *common]
+    final = work / "final" / "last.pt"
+    if a.soup <= 1:
+        final = _train(work / "final", [*final_args, *finetune], a.finetune_epochs)
+    elif completed_epochs(final) < a.finetune_epochs:
+        members = [
+            _train(work / "final" / f"seed{i}", [*final_args, *finetune, "--seed", str(i)], a.finetune_epochs)
+            for i in range(a.soup)
+        ]
+        soup_checkpoints(members, final)
+        _progress(f"final: the weight average of {len(members)} fine-tunings -> {final}")
 
     if a.until == "final":
         return {"final": str(final)}
@@ -266,10 +274,14 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--int8-cv", action="store_true", help="int8 against fp32 on the object-wise Cornell folds")
     p.add_argument("--layout", default="rgd", choices=("rgd", "rgbd"))
     p.add_argument("--normalization", default="tflite", choices=("imagenet", "tflite"))
-    p.add_argument("--pretrain-epochs", type=int, default=6)
-    p.add_argument("--finetune-epochs", type=int, default=3)
-    p.add_argument("--views", type=int, default=4, help="augmented views per image per fine-tuning epoch")
+    # The defaults are the bundled model's recipe (README "Accuracy"): each alternative measured scored lower.
+    p.add_argument("--pretrain-epochs", type=int, default=3)
+    p.add_argument("--finetune-epochs", type=int, default=2)
+    p.add_argument("--views", type=int, default=3, help="augmented views per image per fine-tuning epoch")
     p.add_argument("--depth-dropout", type=float, default=0.5)
+    p.add_argument(
+        "--soup", type=int, default=1, help="fine-tune N times (seeds 0..N-1) and average the weights (a model soup)"
+    )
     p.add_argument("--freeze-blocks", type=int, default=3)
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=1e-3)

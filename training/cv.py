@@ -56,6 +56,7 @@ from training.models import (
 )
 from training.optim import OPTIMIZERS, freeze, make_optimizer, make_scheduler, set_threads
 from training.precision import PRECISIONS
+from training.soup import soup_checkpoints
 from training.views import GraspViews, categories_of, collate, load_samples
 
 MODES = ("cached", "finetune")
@@ -146,6 +147,7 @@ class CVConfig:
     freeze_blocks: int = 0
     depth_dropout: float = 0.0
     eval_no_depth: bool = False  # also test every fold with depth removed (an RGB-only camera)
+    soup: int = 1  # finetune: fine-tune each fold this many times (seeds seed..seed+N-1), test their weight average
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -388,10 +390,35 @@ def evaluate_fold(
     return evaluate(model, DataLoader(views, batch_size=16, collate_fn=collate), mcfg.head, mcfg.input_size, categories)
 
 
+def fit_fold(
+    cfg: CVConfig,
+    mcfg: ModelConfig,
+    out: Path,
+    train_records: Sequence[GraspRecord],
+    test_records: Sequence[GraspRecord],
+    categories: Sequence[str],
+) -> None:
+    """One fold's fine-tuning into ``out/last.pt``: one run, or with ``cfg.soup > 1`` that many runs (seeds
+    ``seed + i``, each in ``out/seedI``, each resumable) and the average of their weights."""
+    if cfg.soup <= 1:
+        fit(mcfg, cfg.train_config(out), train_records, test_records, categories)
+        return
+    members = []
+    for i in range(cfg.soup):
+        member = out / f"seed{i}"
+        if completed_epochs(member / "last.pt") < cfg.epochs:
+            tcfg = dataclasses.replace(cfg.train_config(member), seed=cfg.seed + i)
+            fit(mcfg, tcfg, train_records, test_records, categories)
+        members.append(member / "last.pt")
+    soup_checkpoints(members, out / "last.pt")
+
+
 def run_finetune(
     cfg: CVConfig, records: Sequence[GraspRecord], extra: Sequence[GraspRecord], kinds: Sequence[ModelKind]
 ) -> dict[str, Any]:
-    categories = categories_of(records)
+    # Categories of the training side too: Jacquard folds (no categories) train the bundled model's class head
+    # on the Cornell images beside them, as the final model does.
+    categories = categories_of([*records, *extra])
     results: dict[str, Any] = {}
     for kind in kinds:
         mcfg = cfg.model_config(kind, len(categories))
@@ -406,7 +433,7 @@ def run_finetune(
                 test_records = [records[i] for i in te]
                 fold_cats = categories if kind.classify else []
                 if completed_epochs(out / "last.pt") < cfg.epochs:
-                    fit(mcfg, cfg.train_config(out), train_records, test_records, fold_cats)
+                    fit_fold(cfg, mcfg, out, train_records, test_records, fold_cats)
                 else:  # a fold finished by an earlier, interrupted run of the same command
                     print(
                         f"{kind.name} {split} fold {f}: trained before, evaluating {out / 'last.pt'}", file=sys.stderr
@@ -592,6 +619,7 @@ def main(args: argparse.Namespace, command: str | None = None) -> dict[str, Any]
         freeze_blocks=args.freeze_blocks,
         depth_dropout=args.depth_dropout,
         eval_no_depth=args.eval_no_depth,
+        soup=args.soup,
     )
     report = run(cfg, command if command is not None else shlex.join(["grasp-cv", *sys.argv[1:]]))
     print(markdown_table(report), end="")
