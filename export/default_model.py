@@ -175,12 +175,20 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
     candidates: dict[str, Path] = {}
     for precision in PRECISIONS:
         out = work / "export" / f"{a.name}-{precision}.onnx"
+        calib = None
+        if precision == "int8":
+            # Calibrated as the int8 cross-validation calibrates each fold: on the model's own training images
+            # (here all of them, Cornell and Jacquard; never a test fold there), each with and without depth.
+            from export.exporter import spec_of
+            from export.int8_cv import calibration_inputs
+            from training.data.sources import parse_sources
+            from training.models import read_checkpoint
+
+            calib = calibration_inputs(parse_sources([cornell, jacquard]), spec_of(read_checkpoint(final)), 128)
         try:
-            # int8 calibrates on the final model's own training images (Cornell): never on a test fold.
             export_checkpoint(
-                final, out, int8=precision == "int8", calib=str(data / "cornell") if precision == "int8" else None,
-                parity_data=str(data / "cornell"), name=a.name, version=version, description=desc,
-                cross_validation=cross_validation, log=_progress,
+                final, out, int8=precision == "int8", calib_inputs=calib, parity_data=str(data / "cornell"),
+                name=a.name, version=version, description=desc, cross_validation=cross_validation, log=_progress,
             )  # fmt: skip
         except ExportError as exc:
             if precision == "fp32":

@@ -27,6 +27,9 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+import numpy.typing as npt
+
 from export.images import find_records, network_inputs
 from export.onnx_export import DEFAULT_OPSET, ExportError, export_onnx
 from export.ort_session import make_session, run_batched
@@ -176,6 +179,7 @@ def export_checkpoint(
     *,
     int8: bool = False,
     calib: str | Path | None = None,
+    calib_inputs: npt.NDArray[np.float32] | None = None,
     parity_data: str | None = None,
     parity_images: int = 32,
     calib_images: int = 256,
@@ -189,14 +193,16 @@ def export_checkpoint(
 ) -> ModelCard:
     """Export ``checkpoint`` to ``out`` (+ its card) and verify it; raises :class:`ExportError` on any failed check.
 
-    Nothing is left at ``out`` or its card path when a check fails.
+    Nothing is left at ``out`` or its card path when a check fails. int8 calibrates on the images under
+    ``calib`` (centre crops with their depth), or on ``calib_inputs`` ``(N, C, S, S)``, network inputs
+    prepared by the caller (e.g. :func:`export.int8_cv.calibration_inputs`, with and without depth).
     """
     from training.models import ModelConfig, load_checkpoint
 
     out = Path(out)
     if out.suffix != ".onnx":
         raise ExportError(f"--out must name a .onnx file, got {out}")
-    if int8 and not calib:
+    if int8 and not calib and calib_inputs is None:
         raise ExportError("--int8 needs --calib PATH (real images to calibrate on)")
     t0 = time.perf_counter()
     model, ckpt = load_checkpoint(checkpoint)
@@ -228,9 +234,11 @@ def export_checkpoint(
         parity: dict[str, Any] = {"fp32_vs_torch": report}
         final = fp32_path
         if int8:
-            assert calib is not None
-            calib_records = find_records(calib)
-            cx = network_inputs(calib_records, spec, limit=calib_images)
+            if calib_inputs is not None:
+                cx = calib_inputs
+            else:
+                assert calib is not None
+                cx = network_inputs(find_records(calib), spec, limit=calib_images)
             int8_path = Path(tmp) / "int8.onnx"
             t1 = time.perf_counter()
             quantize_int8(fp32_path, int8_path, cx, input_name=info.input, method=calib_method)
@@ -238,7 +246,11 @@ def export_checkpoint(
             int8_out = run_batched(make_session(int8_path), x)
             agree = top_grasp_agreement(int8_out, fp32_out, cfg.head, cfg.input_size, info.class_output)
             agree["min_agreement"] = INT8_MIN_AGREEMENT
-            agree["calibration"] = {"path": str(calib), "images": len(cx), "method": calib_method}
+            agree["calibration"] = {
+                "path": str(calib) if calib else "inputs given (see the card's training entry)",
+                "images": len(cx),
+                "method": calib_method,
+            }
             parity["int8_vs_fp32"] = agree
             log(
                 f"int8 top grasp matches fp32 on {agree['top_grasp_agreement']:.1%} of {agree['images']} images "

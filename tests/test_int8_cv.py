@@ -13,6 +13,7 @@ from export.int8_cv import main as int8_main
 from service.card import load_card
 from training.cv import get_args_parser as cv_parser
 from training.cv import main as cv_main
+from training.models import read_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +27,7 @@ def finetuned_cv(cornell_root: Path, tmp_path_factory: pytest.TempPathFactory) -
         ["--data", f"cornell:{cornell_root}", "--extra", f"cornell:{synth}", "--mode", "finetune",
          "--models", "alexnet/direct", "--alexnet-width", "0.25", "--fc-sizes", "32", "32", "--input-size", "64",
          "--split", "object", "--folds", "2", "--epochs", "1", "--views", "1", "--batch-size", "16",
-         "--depth-dropout", "0.5", "--out", str(out / "run"), "--no-progress"]
+         "--depth-dropout", "0.5", "--soup", "2", "--out", str(out / "run"), "--no-progress"]
     )  # fmt: skip
     cv_main(args)
     return out / "run"
@@ -35,6 +36,9 @@ def finetuned_cv(cornell_root: Path, tmp_path_factory: pytest.TempPathFactory) -
 def test_int8_cv_scores_every_fold_with_training_only_calibration(finetuned_cv: Path) -> None:
     saved = json.loads((finetuned_cv / "cv.json").read_text())
     folds = saved["results"]["alexnet/direct"]["object"]["folds"]
+    # --soup 2: each fold's tested model is the weight average of two fine-tunings with their own seeds.
+    soup = read_checkpoint(finetuned_cv / "alexnet_direct" / "object" / "fold0" / "last.pt")["soup"]
+    assert soup["seeds"] == [0, 1] and all(Path(m).is_file() for m in soup["members"])
     for fold in folds:
         train, test = fold_records(saved, fold)
         # The fold's own test images are never calibration candidates; the extra images always are.

@@ -575,6 +575,9 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--freeze-blocks", type=int, default=0, help="finetune: freeze the encoder stem and N blocks")
     p.add_argument("--depth-dropout", type=float, default=0.0, help="finetune: probability a view loses its depth")
     p.add_argument("--eval-no-depth", action="store_true", help="also test every fold with its depth removed")
+    p.add_argument(
+        "--soup", type=int, default=1, help="finetune: N fine-tunings per fold (N seeds), tested as their average"
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
 
