@@ -156,7 +156,11 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
         final = _train(work / "final", [*final_args, *finetune], a.finetune_epochs)
     elif completed_epochs(final) < a.finetune_epochs:
         members = [
-            _train(work / "final" / f"seed{i}", [*final_args, *finetune, "--seed", str(i)], a.finetune_epochs)
+            _train(
+                work / "final" / f"seed{i}",
+                [*final_args, *finetune, "--seed", str(i), "--init-seed", "0"],  # shared init: fresh heads alike
+                a.finetune_epochs,
+            )
             for i in range(a.soup)
         ]
         soup_checkpoints(members, final)

@@ -407,7 +407,7 @@ def fit_fold(
     for i in range(cfg.soup):
         member = out / f"seed{i}"
         if completed_epochs(member / "last.pt") < cfg.epochs:
-            tcfg = dataclasses.replace(cfg.train_config(member), seed=cfg.seed + i)
+            tcfg = dataclasses.replace(cfg.train_config(member), seed=cfg.seed + i, init_seed=cfg.seed)
             fit(mcfg, tcfg, train_records, test_records, categories)
         members.append(member / "last.pt")
     soup_checkpoints(members, out / "last.pt")

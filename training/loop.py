@@ -77,6 +77,9 @@ class TrainConfig:
     workers: int = 0
     threads: int = 0  # 0: every core
     seed: int = 0
+    # The seed of the fresh weights (a head --init does not supply); None: ``seed``. Soup members share it, so
+    # that their fresh class heads start alike and their average is a model, not a blur of unrelated heads.
+    init_seed: int | None = None
     progress: bool = True
     plot: bool = True
     heatmap_weight: float = 1.0
@@ -251,7 +254,7 @@ def fit(
     """
     world = current()
     set_threads(cfg.threads, world)
-    torch.manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed if cfg.init_seed is None else cfg.init_seed)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     spec = model_cfg.preprocess_spec()

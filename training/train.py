@@ -55,6 +55,9 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="data loader processes (0: augment in the main process)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: every core)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--init-seed", type=int, default=None, help="seed of the fresh weights (default: --seed); soup members share it"
+    )
     p.add_argument("--resume", default=None, help="checkpoint to continue from (its model config wins)")
     p.add_argument("--backbone-lr-scale", type=float, default=1.0, help="encoder learning rate / --lr")
     p.add_argument("--precision", default="fp32", choices=PRECISIONS, help="bf16: CPU autocast (measure first)")
@@ -88,6 +91,7 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
         workers=args.workers,
         threads=args.threads,
         seed=args.seed,
+        init_seed=args.init_seed,
         progress=not args.no_progress,
         plot=not args.no_plot,
         backbone_lr_scale=args.backbone_lr_scale,
