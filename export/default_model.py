@@ -32,12 +32,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+from export import int8_cv
 from export.exporter import export_checkpoint, sha256_of
-from export.int8_cv import INT8_MAX_LOSS
+from export.int8_cv import INT8_MAX_LOSS, calibration_inputs
 from export.onnx_export import ExportError
 from service.card import card_path_for, load_card, save_card
+from training.data.sources import parse_sources
 from training.models import completed_epochs
-from training.soup import soup_checkpoints
+from training.soup import train_soup
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = Path("..") / "shared" / "data"  # relative to the repository: cards never hold this machine's paths
@@ -135,8 +137,6 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
             cv_reports[name] = cv_main(cv_parser().parse_args(argv), command=shlex.join(["grasp-cv", *argv]))
     int8_cv_path = work / "cv-cornell-object" / "int8_cv.json"
     if a.int8_cv:
-        from export import int8_cv
-
         if not (work / "cv-cornell-object" / "cv.json").is_file():
             raise SystemExit("--int8-cv needs the object-wise Cornell cross-validation: add --cv")
         _progress(f"stage 2: int8 against fp32 on the object-wise Cornell folds -> {int8_cv_path}")
@@ -155,16 +155,13 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
     if a.soup <= 1:
         final = _train(work / "final", [*final_args, *finetune], a.finetune_epochs)
     elif completed_epochs(final) < a.finetune_epochs:
-        members = [
-            _train(
-                work / "final" / f"seed{i}",
-                [*final_args, *finetune, "--seed", str(i), "--init-seed", "0"],  # shared init: fresh heads alike
-                a.finetune_epochs,
-            )
-            for i in range(a.soup)
-        ]
-        soup_checkpoints(members, final)
-        _progress(f"final: the weight average of {len(members)} fine-tunings -> {final}")
+        seeds = ["--init-seed", "0"]  # the members' fresh weights alike (training.soup)
+        train_soup(
+            work / "final",
+            a.soup,
+            lambda out, i: _train(out, [*final_args, *finetune, "--seed", str(i), *seeds], a.finetune_epochs),
+        )
+        _progress(f"final: the weight average of {a.soup} fine-tunings -> {final}")
 
     if a.until == "final":
         return {"final": str(final)}
@@ -177,20 +174,17 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
         "Cornell and Jacquard RGB-D with depth dropout."
     )
     candidates: dict[str, Path] = {}
+    spec = None  # the fp32 export's (the first): int8 calibrates through the same preprocessing
     for precision in PRECISIONS:
         out = work / "export" / f"{a.name}-{precision}.onnx"
         calib = None
         if precision == "int8":
             # Calibrated as the int8 cross-validation calibrates each fold: on the model's own training images
             # (here all of them, Cornell and Jacquard; never a test fold there), each with and without depth.
-            from export.exporter import spec_of
-            from export.int8_cv import calibration_inputs
-            from training.data.sources import parse_sources
-            from training.models import read_checkpoint
-
-            calib = calibration_inputs(parse_sources([cornell, jacquard]), spec_of(read_checkpoint(final)), 128)
+            assert spec is not None
+            calib = calibration_inputs(parse_sources([cornell, jacquard]), spec, 128)
         try:
-            export_checkpoint(
+            exported = export_checkpoint(
                 final, out, int8=precision == "int8", calib_inputs=calib, parity_data=str(data / "cornell"),
                 name=a.name, version=version, description=desc, cross_validation=cross_validation, log=_progress,
             )  # fmt: skip
@@ -199,6 +193,7 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
                 raise
             _progress(f"int8 export failed its check, fp32 only: {exc}")
             continue
+        spec = spec or exported.spec()
         candidates[precision] = out
     int8_report = json.loads(int8_cv_path.read_text()) if int8_cv_path.is_file() else None
     chosen = a.precision

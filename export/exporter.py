@@ -247,7 +247,7 @@ def export_checkpoint(
             agree = top_grasp_agreement(int8_out, fp32_out, cfg.head, cfg.input_size, info.class_output)
             agree["min_agreement"] = INT8_MIN_AGREEMENT
             agree["calibration"] = {
-                "path": str(calib) if calib else "inputs given (see the card's training entry)",
+                "path": str(calib) if calib else "network inputs given by the caller",
                 "images": len(cx),
                 "method": calib_method,
             }

@@ -58,6 +58,15 @@ def read_positives(record: GraspRecord) -> Corners:
     return read_cornell_rectangles(record.pos_path)[0]
 
 
+def spread_evenly(records: Sequence[GraspRecord], limit: int | None) -> list[GraspRecord]:
+    """At most ``limit`` of ``records`` at evenly spaced positions, first and last included, in their order
+    (so that every object of a sorted dataset is represented); all of them without a limit."""
+    recs = list(records)
+    if limit is not None and limit < len(recs):
+        recs = [recs[i] for i in np.linspace(0, len(recs) - 1, limit).round().astype(int)]
+    return recs
+
+
 def network_inputs(
     records: Sequence[GraspRecord], spec: PreprocessSpec, limit: int | None = None
 ) -> npt.NDArray[np.float32]:
@@ -66,11 +75,7 @@ def network_inputs(
     With ``limit`` smaller than the number of records, the records are taken
     evenly spread over the list (so that every object of a sorted dataset is represented).
     """
-    recs = list(records)
-    if limit is not None and limit < len(recs):
-        idx = np.linspace(0, len(recs) - 1, limit).round().astype(int)
-        recs = [recs[i] for i in idx]
-    xs = [preprocess(*read_rgbd(r), spec)[0] for r in recs]
+    xs = [preprocess(*read_rgbd(r), spec)[0] for r in spread_evenly(records, limit)]
     if not xs:
         return np.zeros((0, spec.channels, spec.input_size, spec.input_size), np.float32)
     return np.stack(xs).astype(np.float32, copy=False)

@@ -29,7 +29,7 @@ import numpy as np
 
 from export.eval import evaluate
 from export.exporter import export_checkpoint
-from export.images import read_rgbd
+from export.images import read_rgbd, spread_evenly
 from export.quantize import CALIBRATION_METHODS, quantize_int8
 from service.card import card_path_for, save_card
 from service.preprocess import PreprocessSpec, preprocess
@@ -40,7 +40,6 @@ from training.data.sources import parse_sources
 from training.models import sha256_of
 
 INT8_MAX_LOSS = 0.01
-PRECISIONS = ("fp32", "int8")
 
 
 def _progress(msg: str) -> None:
@@ -50,25 +49,28 @@ def _progress(msg: str) -> None:
 def calibration_inputs(records: list[GraspRecord], spec: PreprocessSpec, limit: int) -> np.ndarray:
     """``(2K, C, S, S)``: ``K <= limit / 2`` training images (spread evenly over ``records``) as the service
     preprocesses them, each with its depth and as a camera without depth sends it (no valid pixel)."""
-    k = min(len(records), max(1, limit // 2))
-    picks = [records[i] for i in np.linspace(0, len(records) - 1, k).round().astype(int)]
     xs = []
-    for r in picks:
+    for r in spread_evenly(records, max(1, limit // 2)):
         rgb, depth = read_rgbd(r)
         xs += [preprocess(rgb, depth, spec)[0], preprocess(rgb, np.zeros_like(depth), spec)[0]]
     return np.stack(xs).astype(np.float32, copy=False)
 
 
-def fold_records(report: dict[str, Any], fold: dict[str, Any]) -> tuple[list[GraspRecord], list[GraspRecord]]:
-    """``(train, test)`` records of one fold, rebuilt from the run's data specs and the fold's ``test_ids``."""
+def run_records(report: dict[str, Any]) -> tuple[list[GraspRecord], list[GraspRecord]]:
+    """``(data, extra)``: the records of a ``grasp-cv`` report's ``--data`` and ``--extra`` specs."""
     cfg = report["config"]
-    data = parse_sources(cfg["data"])
-    extra = parse_sources(cfg.get("extra") or [])
+    return parse_sources(cfg["data"]), parse_sources(cfg.get("extra") or [])
+
+
+def fold_records(
+    data: list[GraspRecord], extra: list[GraspRecord], fold: dict[str, Any]
+) -> tuple[list[GraspRecord], list[GraspRecord]]:
+    """``(train, test)`` records of one fold of :func:`run_records`' records, split by the fold's ``test_ids``."""
     test_ids = set(fold["test_ids"])
     test = [r for r in data if r.image_id in test_ids]
     if len(test) != len(test_ids):
         missing = sorted(test_ids - {r.image_id for r in test})
-        raise DatasetError(f"fold {fold['fold']}: test images not found under {cfg['data']}: {missing[:5]}")
+        raise DatasetError(f"fold {fold['fold']}: test images not found in the run's --data: {missing[:5]}")
     return [r for r in data if r.image_id not in test_ids] + extra, test
 
 
@@ -135,6 +137,7 @@ def run(cv_dir: Path, calib_images: int = 128, method: str = "minmax", command: 
     if rest:
         raise SystemExit(f"{cv_dir}: one model kind per run, this one has {len(rest) + 1}")
     t0 = time.perf_counter()
+    data, extra = run_records(report)
     splits: dict[str, Any] = {}
     for split in ("object", "image"):
         if split not in result:
@@ -145,7 +148,7 @@ def run(cv_dir: Path, calib_images: int = 128, method: str = "minmax", command: 
             ckpt = cv_dir / kind_name.replace("/", "_") / split / f"fold{f}" / "last.pt"
             if not ckpt.is_file():
                 raise SystemExit(f"{ckpt}: missing; re-run the cross-validation that wrote {cv_dir / 'cv.json'}")
-            train, test = fold_records(report, fold)
+            train, test = fold_records(data, extra, fold)
             _progress(f"{split} fold {f}: {len(train)} calibration candidates, {len(test)} test images")
             r = run_fold(ckpt, train, test, ckpt.parent / "onnx", calib_images, method, report["config"]["data"][0])
             _progress(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from export.int8_cv import INT8_MAX_LOSS, fold_records
+from export.int8_cv import INT8_MAX_LOSS, fold_records, run_records
 from export.int8_cv import get_args_parser as int8_parser
 from export.int8_cv import main as int8_main
 from service.card import load_card
@@ -39,8 +39,9 @@ def test_int8_cv_scores_every_fold_with_training_only_calibration(finetuned_cv: 
     # --soup 2: each fold's tested model is the weight average of two fine-tunings with their own seeds.
     soup = read_checkpoint(finetuned_cv / "alexnet_direct" / "object" / "fold0" / "last.pt")["soup"]
     assert soup["seeds"] == [0, 1] and all(Path(m).is_file() for m in soup["members"])
+    data, extra = run_records(saved)
     for fold in folds:
-        train, test = fold_records(saved, fold)
+        train, test = fold_records(data, extra, fold)
         # The fold's own test images are never calibration candidates; the extra images always are.
         # (by file: the synthetic extra images reuse Cornell's image ids)
         assert not {r.rgb_path for r in train} & {r.rgb_path for r in test}

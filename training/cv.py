@@ -56,7 +56,7 @@ from training.models import (
 )
 from training.optim import OPTIMIZERS, freeze, make_optimizer, make_scheduler, set_threads
 from training.precision import PRECISIONS
-from training.soup import soup_checkpoints
+from training.soup import train_soup
 from training.views import GraspViews, categories_of, collate, load_samples
 
 MODES = ("cached", "finetune")
@@ -403,14 +403,14 @@ def fit_fold(
     if cfg.soup <= 1:
         fit(mcfg, cfg.train_config(out), train_records, test_records, categories)
         return
-    members = []
-    for i in range(cfg.soup):
-        member = out / f"seed{i}"
-        if completed_epochs(member / "last.pt") < cfg.epochs:
-            tcfg = dataclasses.replace(cfg.train_config(member), seed=cfg.seed + i, init_seed=cfg.seed)
+
+    def member(path: Path, i: int) -> Path:
+        if completed_epochs(path / "last.pt") < cfg.epochs:
+            tcfg = dataclasses.replace(cfg.train_config(path), seed=cfg.seed + i, init_seed=cfg.seed)
             fit(mcfg, tcfg, train_records, test_records, categories)
-        members.append(member / "last.pt")
-    soup_checkpoints(members, out / "last.pt")
+        return path / "last.pt"
+
+    train_soup(out, cfg.soup, member)
 
 
 def run_finetune(

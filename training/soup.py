@@ -9,7 +9,7 @@ training for less of that luck.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -65,3 +65,12 @@ def soup_checkpoints(members: Sequence[str | Path], out: str | Path) -> dict[str
     }
     save_checkpoint(out, soup)
     return soup
+
+
+def train_soup(out: str | Path, n: int, train_member: Callable[[Path, int], Path]) -> Path:
+    """Train ``n`` members, ``train_member(out / f"seed{i}", i)`` returning member ``i``'s checkpoint, and write
+    their soup to ``out/last.pt``, which it returns. The callers train member ``i`` with seed ``base + i`` and
+    every member's fresh weights from the base seed (``TrainConfig.init_seed``)."""
+    members = [train_member(Path(out) / f"seed{i}", i) for i in range(n)]
+    soup_checkpoints(members, Path(out) / "last.pt")
+    return Path(out) / "last.pt"
