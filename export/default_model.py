@@ -37,6 +37,7 @@ from export.exporter import export_checkpoint, sha256_of
 from export.int8_cv import INT8_MAX_LOSS, calibration_inputs
 from export.onnx_export import ExportError
 from service.card import card_path_for, load_card, save_card
+from service.preprocess import DEPTH_MODES, NORMALIZATIONS
 from training.data.sources import parse_sources
 from training.models import completed_epochs
 from training.soup import train_soup
@@ -74,7 +75,7 @@ def _train(out: Path, argv: list[str], epochs: int) -> Path:
 def recipe_args(a: argparse.Namespace) -> list[str]:
     """Options shared by every fine-tuning stage."""
     return [
-        "--head", "dense", "--layout", a.layout, "--normalization", a.normalization,
+        "--head", "dense", "--layout", a.layout, "--normalization", a.normalization, "--depth-mode", a.depth_mode,
         "--optimizer", "adamw", "--lr", str(a.lr), "--weight-decay", "1e-4", "--backbone-lr-scale", "0.3",
         "--batch-size", str(a.batch_size), "--freeze-blocks", str(a.freeze_blocks), "--precision", a.train_precision,
         "--max-rotation", "180", "--max-translation", "50",
@@ -280,7 +281,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--int8-cv", action="store_true", help="int8 against fp32 on the object-wise Cornell folds")
     p.add_argument("--layout", default="rgd", choices=("rgd", "rgbd"))
-    p.add_argument("--normalization", default="tflite", choices=("imagenet", "tflite"))
+    p.add_argument("--normalization", default="tflite", choices=NORMALIZATIONS)
+    p.add_argument("--depth-mode", default="range", choices=DEPTH_MODES, help="depth range or height above table")
     # The defaults are the bundled model's recipe (README "Accuracy"): each alternative measured scored lower.
     p.add_argument("--pretrain-epochs", type=int, default=3)
     p.add_argument("--finetune-epochs", type=int, default=2)

@@ -11,7 +11,10 @@ Pipeline (DESIGN.md; Redmon & Angelova 2015, section IV):
 4. resize to ``input_size`` (224), still uint8;
 5. depth normalised to ``1..255`` inside the crop (near is bright; invalid
    stays 0) and put in the blue channel (``rgd``) or as a fourth channel
-   (``rgbd``);
+   (``rgbd``). ``depth_mode`` ``range`` spreads the depth between robust
+   percentiles; ``table`` spreads the height above the crop's dominant smooth
+   surface (the table), so that a tilted camera's table gradient does not
+   take the range the objects need;
 6. float32 ``(x / 255 - mean) / std`` per channel, channels first.
 
 :class:`CropBox` maps grasps between network pixels and the pixels of the
@@ -44,6 +47,8 @@ DEPTH_MEAN, DEPTH_STD = 0.5, 0.25
 # TensorFlow Lite's EfficientNet-Lite inputs: (x - 127) / 128 on every channel, x in 0..255.
 TFLITE_MEAN, TFLITE_STD = 127.0 / 255.0, 128.0 / 255.0
 NORMALIZATIONS = ("imagenet", "tflite")
+#: How depth becomes the uint8 depth channel (:func:`depth_to_u8`, :func:`height_to_u8`).
+DEPTH_MODES = ("range", "table")
 
 
 class ImageDecodeError(ValueError):
@@ -64,10 +69,13 @@ class PreprocessSpec:
     mean: tuple[float, ...] = (IMAGENET_MEAN[0], IMAGENET_MEAN[1], DEPTH_MEAN)
     std: tuple[float, ...] = (IMAGENET_STD[0], IMAGENET_STD[1], DEPTH_STD)
     depth_percentiles: tuple[float, float] = field(default=(1.0, 99.0))
+    depth_mode: str = "range"
 
     def __post_init__(self) -> None:
         if self.layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
+        if self.depth_mode not in DEPTH_MODES:
+            raise ValueError(f"depth_mode must be one of {', '.join(DEPTH_MODES)}, got {self.depth_mode!r}")
         n = self.channels
         if len(self.mean) != n or len(self.std) != n:
             raise ValueError(f"layout {self.layout!r} needs {n} mean/std values")
@@ -105,6 +113,7 @@ class PreprocessSpec:
             mean=tuple(float(v) for v in d["mean"]),
             std=tuple(float(v) for v in d["std"]),
             depth_percentiles=tuple(float(v) for v in d.get("depth_percentiles", (1.0, 99.0))),  # type: ignore[arg-type]
+            depth_mode=str(d.get("depth_mode", "range")),  # cards written before the option: range
         )
 
 
@@ -521,6 +530,119 @@ def depth_to_u8(depth: npt.NDArray[np.float32], percentiles: tuple[float, float]
     return out
 
 
+#: Pixel step of the grid the table surface is fitted on: 1 pixel in 36 of a 224 x 224 crop, about 1,400 points.
+_TABLE_STEP = 6
+#: Fits of a plane, then of the quadric, each on the ``_TABLE_KEEP`` of the grid's pixels nearest the last
+#: fit (a trimmed least squares: objects and raised scenery, a fraction of the crop, fall out).
+_TABLE_REFITS = 3
+_TABLE_KEEP = 0.7
+
+
+def _quadric_terms(u: npt.NDArray[np.float64], v: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    return np.stack([u * u, v * v, u * v, u, v, np.ones_like(u)], axis=-1)
+
+
+def height_above_table(depth: npt.NDArray[np.float32]) -> F32 | None:
+    """Metres toward the camera from the dominant smooth surface of the valid pixels (the table).
+
+    ``(H, W)`` metres (0 = invalid) -> ``(H, W)`` float32 (meaningless at invalid pixels), or ``None``
+    with fewer than 6 valid pixels on the fitting grid. The surface is a quadric in pixel coordinates,
+    not a plane, because a range image (Cornell's depth is each point's distance, not its z) of a flat
+    table is curved. Trimmed least squares on a sub-grid, so that what stands on the table does not lift it.
+    """
+    h, w = depth.shape
+    sub = depth[::_TABLE_STEP, ::_TABLE_STEP]
+    m = sub > 0
+    if int(m.sum()) < 6:
+        return None
+    vs, us = np.nonzero(m)
+    # Coordinates in units of the crop side keep the normal equations well conditioned.
+    scale = 1.0 / max(h, w)
+    a = _quadric_terms(us * (_TABLE_STEP * scale), vs * (_TABLE_STEP * scale))
+    z = sub[m].astype(np.float64)
+    keep = np.ones(z.size, dtype=bool)
+    kth = int(_TABLE_KEEP * (z.size - 1))
+    coef = np.zeros(6)
+    # A plane first (columns u, v, 1): too stiff to bend towards a raised band, so the refits drop it;
+    # then the quadric on the plane's inliers.
+    for cols in ([3, 4, 5],) * _TABLE_REFITS + ([0, 1, 2, 3, 4, 5],) * _TABLE_REFITS:
+        coef = np.zeros(6)
+        ak = a[keep][:, cols]
+        try:  # normal equations: a 3x3 or 6x6 solve, a tenth of lstsq's SVD on this small a system
+            coef[cols] = np.linalg.solve(ak.T @ ak, ak.T @ z[keep])
+        except np.linalg.LinAlgError:  # degenerate grid (one row or column of valid pixels)
+            coef[cols] = np.linalg.lstsq(ak, z[keep], rcond=None)[0]
+        r = np.abs(z - a @ coef)
+        keep = r <= np.partition(r, kth)[kth]
+    # The surface is separable into a column term, a row term and the cross term u * v.
+    u = np.arange(w, dtype=np.float64) * scale
+    v = np.arange(h, dtype=np.float64) * scale
+    col_term = (coef[0] * u * u + coef[3] * u + coef[5]).astype(np.float32)
+    row_term = (coef[1] * v * v + coef[4] * v).astype(np.float32)
+    surface = np.outer((coef[2] * v).astype(np.float32), u.astype(np.float32))
+    surface += row_term[:, None]
+    surface += col_term[None, :]
+    surface -= depth
+    return surface
+
+
+#: Heights under this many robust sigmas of the table's noise are the table.
+_NOISE_FLOOR = 2.0
+
+#: A raised region is scenery, not an object, where it runs along more than this fraction of one crop side.
+_BORDER_RUN = 0.5
+
+
+def _scenery(raised: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+    """The connected regions of ``raised`` that run along more than ``_BORDER_RUN`` of a side of the crop.
+
+    The back edge of Cornell's table enters every frame from the top as a band some 10 cm above the
+    table: as bright as the objects, and where a network trusting depth placed its top grasp. An object
+    at the crop's edge touches a side over its own width only.
+    """
+    n, labels = cv2.connectedComponents(raised.astype(np.uint8), connectivity=4)
+    if n <= 1:
+        return np.zeros(raised.shape, dtype=bool)
+    h, w = raised.shape
+    run = np.zeros(n, dtype=np.int64)
+    for side, length in ((labels[0], w), (labels[-1], w), (labels[:, 0], h), (labels[:, -1], h)):
+        counts = np.bincount(side, minlength=n)
+        run = np.maximum(run, np.where(counts > _BORDER_RUN * length, counts, 0))
+    run[0] = 0  # the background label
+    scenery = (run[labels] > 0).astype(np.uint8)
+    # and its rim, which the threshold that found it left out
+    return np.asarray(cv2.dilate(scenery, np.ones((5, 5), np.uint8)) > 0)
+
+
+def height_to_u8(depth: npt.NDArray[np.float32], top_percentile: float = 99.5) -> U8:
+    """Metres -> uint8 by height above the table (:func:`height_above_table`): the table and below 1, the
+    ``top_percentile`` of the heights (at least 6 robust sigmas of the table's noise) 255; invalid 0.
+    Raised scenery along a side of the crop (:func:`_scenery`) is set to the table's level.
+
+    Falls back to :func:`depth_to_u8` when too few pixels are valid to fit a table.
+    """
+    height = height_above_table(depth)
+    if height is None:
+        return depth_to_u8(depth)
+    valid = depth > 0
+    noise = 1.4826 * float(np.median(np.abs(height[valid][::4])))
+
+    def top_of(vals: npt.NDArray[np.float32]) -> float:
+        sample = vals[::4] if vals.size >= 256 else vals
+        return max(float(np.percentile(sample, top_percentile)), 6.0 * noise, 1e-6)
+
+    height[~valid] = 0.0
+    height[_scenery(height > 0.2 * top_of(height[valid]))] = 0.0
+    # A sensor's speckle (Kinect: a few mm) would be spread into texture the objects do not have.
+    height = np.asarray(cv2.medianBlur(height, 5), dtype=np.float32)
+    height[height < _NOISE_FLOOR * noise] = 0.0
+    vals = height[valid]
+    top = top_of(vals)
+    out = np.zeros(depth.shape, dtype=np.uint8)
+    out[valid] = (1.0 + np.clip(vals, 0.0, top) * (254.0 / top)).astype(np.uint8)
+    return out
+
+
 def crop_resize(rgb: U8, depth: F32 | StoredDepth, box: CropBox, spec: PreprocessSpec) -> U8:
     """Crop first, then resize and combine: ``(H, W, 3)`` uint8 + ``(H, W)`` metres -> ``(S, S, C)`` uint8.
 
@@ -535,7 +657,7 @@ def crop_resize(rgb: U8, depth: F32 | StoredDepth, box: CropBox, spec: Preproces
     raw = depth.values if isinstance(depth, StoredDepth) else depth
     picked = cv2.resize(np.ascontiguousarray(raw[sl]), size, interpolation=cv2.INTER_NEAREST)
     depth_c: F32 = depth.metres(picked) if isinstance(depth, StoredDepth) else np.asarray(picked, dtype=np.float32)
-    d8 = depth_to_u8(depth_c, spec.depth_percentiles)
+    d8 = height_to_u8(depth_c) if spec.depth_mode == "table" else depth_to_u8(depth_c, spec.depth_percentiles)
     if spec.layout == "rgd":
         out = rgb_c.copy()
         out[..., 2] = d8

@@ -70,6 +70,8 @@ def test_bad_choices_list_the_valid_ones() -> None:
         ModelConfig(backbone="resnet")
     with pytest.raises(ValueError, match="direct, multigrasp"):
         ModelConfig(head="yolo")
+    with pytest.raises(ValueError, match="range, table"):
+        ModelConfig(depth_mode="plane")
     with pytest.raises(ValueError, match="multiple of grid"):
         build_model(small("efficientnet_lite0", "multigrasp", 0, 96, 7, "rgd"))
 

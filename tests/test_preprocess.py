@@ -339,3 +339,77 @@ def test_stored_depth_is_as_depth_pixel_for_pixel(dtype: type, scale: float | No
     spec = pp.PreprocessSpec(input_size=16)
     rgb = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
     assert np.array_equal(pp.preprocess(rgb, s, spec)[0], pp.preprocess(rgb, full, spec)[0])
+
+
+def _table(shape: tuple[int, int], tilt: float, range_image: bool) -> np.ndarray:
+    """A flat table 1 m away seen by a tilted camera: as z, or as each point's distance (Cornell's range image)."""
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    z = 1.0 + tilt * (v / h)
+    if range_image:  # distance of the point behind pixel (u, v): Cornell's 320 px crop of a Kinect (f = 525 px)
+        f = 1.64 * w
+        z = z * np.sqrt(1.0 + ((u - w / 2) / f) ** 2 + ((v - h / 2) / f) ** 2)
+    return z.astype(np.float32)
+
+
+@pytest.mark.parametrize("range_image", [False, True])
+def test_height_to_u8_finds_an_object_on_a_tilted_table(range_image: bool) -> None:
+    d = _table((96, 96), tilt=0.3, range_image=range_image)
+    d[40:56, 40:56] -= 0.05  # a 5 cm box toward the camera
+    d[0:4, :] = 0.0  # a hole
+    before = d.copy()
+    u = pp.height_to_u8(d)
+    assert np.array_equal(d, before)  # input untouched
+    assert np.all(u[0:4] == 0)
+    table = np.ones(d.shape, bool)
+    table[36:60, 36:60] = False
+    table[0:4] = False
+    # The table gradient (30 cm over the image) is gone, up to the quadric's misfit of a range image (< 1 cm).
+    assert np.percentile(u[table], 99) <= (3 if not range_image else 50)
+    assert u[44:52, 44:52].min() >= 250
+    # The depth range mode spreads the gradient instead: the box is no brighter than the near edge of the table.
+    r = pp.depth_to_u8(d)
+    assert r[44:52, 44:52].min() < r[4:8, :].max()
+
+
+def test_height_to_u8_without_enough_depth_falls_back_to_the_range() -> None:
+    d = np.zeros((20, 20), np.float32)
+    d[0, 0] = 1.0
+    assert np.array_equal(pp.height_to_u8(d), pp.depth_to_u8(d))
+    assert pp.height_to_u8(np.zeros((8, 8), np.float32)).max() == 0
+
+
+def test_depth_mode_is_in_the_spec_and_old_cards_read_as_range() -> None:
+    spec = pp.PreprocessSpec(depth_mode="table")
+    assert pp.PreprocessSpec.from_dict(spec.to_dict()) == spec
+    old = spec.to_dict()
+    del old["depth_mode"]
+    assert pp.PreprocessSpec.from_dict(old).depth_mode == "range"
+    with pytest.raises(ValueError, match="range, table"):
+        pp.PreprocessSpec(depth_mode="plane")
+
+
+def test_height_to_u8_drops_scenery_along_a_side_but_keeps_objects_at_the_edge() -> None:
+    d = _table((96, 96), tilt=0.2, range_image=False)
+    d[0:10, :] -= 0.10  # the back of the table, 10 cm up, along the whole top side
+    d[40:56, 40:56] -= 0.03  # a 3 cm box
+    d[60:70, 86:96] -= 0.03  # a box cut by the crop's right side (10 of 96 px along it)
+    u = pp.height_to_u8(d)
+    assert u[0:10].max() <= 3
+    assert u[44:52, 44:52].min() >= 250  # the box, not the band, now takes the top of the range
+    assert u[62:68, 90:96].min() >= 250
+
+
+def test_crop_resize_encodes_depth_as_the_spec_says() -> None:
+    rgb = np.full((120, 160, 3), 90, np.uint8)
+    d = _table((120, 160), tilt=0.3, range_image=False)
+    d[50:70, 70:90] -= 0.04
+    spec = pp.PreprocessSpec(input_size=64, depth_mode="table")
+    box = pp.center_crop_box(120, 160, spec)
+    out = pp.crop_resize(rgb, d, box, spec)
+    crop = d[box.y0 : box.y0 + box.side, box.x0 : box.x0 + box.side]
+    picked = cv2.resize(crop, (64, 64), interpolation=cv2.INTER_NEAREST)
+    assert np.array_equal(out[..., 2], pp.height_to_u8(picked))
+    ranged = pp.crop_resize(rgb, d, box, pp.PreprocessSpec(input_size=64))
+    assert np.array_equal(ranged[..., 2], pp.depth_to_u8(picked))
+    assert not np.array_equal(out[..., 2], ranged[..., 2])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -206,3 +207,16 @@ def test_init_moves_the_encoder_across_grasp_heads(tmp_path: Path) -> None:
     other = build_model(tiny_alexnet("direct", size=96))
     with pytest.raises(SystemExit, match="encoder differs from this run's in \\['input_size'\\]"):
         init_from(other, str(path))
+
+
+def test_init_allows_another_depth_mode_and_the_checkpoint_keeps_its_own(tmp_path: Path) -> None:
+    from training.loop import init_from
+
+    src = build_model(tiny_alexnet("direct"))
+    path = tmp_path / "src.pt"
+    torch.save({"model": src.state_dict(), "config": src.cfg.to_dict()}, path)
+    cfg = dataclasses.replace(tiny_alexnet("direct"), depth_mode="table")
+    dst = build_model(cfg)
+    init_from(dst, str(path))  # an RGB-only pretraining fine-tuned with another depth encoding
+    assert all(torch.equal(dst.state_dict()[k], v) for k, v in src.state_dict().items())
+    assert cfg.preprocess_spec().depth_mode == "table"

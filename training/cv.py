@@ -37,7 +37,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader
 
-from service.preprocess import NORMALIZATIONS
+from service.preprocess import DEPTH_MODES, NORMALIZATIONS
 from training.data.records import GraspRecord
 from training.data.splits import SPLITS, kfold
 from training.evaluation import evaluate
@@ -139,6 +139,7 @@ class CVConfig:
     cache_dir: str = ""  # where cached features are kept between runs ("" = not kept)
     progress: bool = True
     normalization: str = "tflite"
+    depth_mode: str = "range"
     # finetune mode: start every fold from these weights (pretrained on data no fold tests), speed knobs
     init: str = ""
     backbone_lr_scale: float = 1.0
@@ -175,6 +176,7 @@ class CVConfig:
             head_channels=self.head_channels,
             head_fc=self.head_fc,
             normalization=self.normalization,
+            depth_mode=self.depth_mode,
         )
 
     def train_config(self, out: Path) -> TrainConfig:
@@ -568,6 +570,7 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/cv")
     p.add_argument("--cache-dir", default="", help="keep cached features here and reuse them in later runs")
     p.add_argument("--normalization", default="tflite", choices=NORMALIZATIONS)
+    p.add_argument("--depth-mode", default="range", choices=DEPTH_MODES, help="depth range or height above table")
     p.add_argument("--init", default="", help="finetune: start every fold from this checkpoint (pretrained elsewhere)")
     p.add_argument("--backbone-lr-scale", type=float, default=1.0, help="finetune: encoder lr / --lr")
     p.add_argument("--precision", default="fp32", choices=PRECISIONS)
@@ -615,6 +618,7 @@ def main(args: argparse.Namespace, command: str | None = None) -> dict[str, Any]
         cache_dir=args.cache_dir,
         progress=not args.no_progress,
         normalization=args.normalization,
+        depth_mode=args.depth_mode,
         init=args.init,
         backbone_lr_scale=args.backbone_lr_scale,
         precision=args.precision,

@@ -215,7 +215,9 @@ def init_from(model: GraspNet, path: str) -> None:
     (e.g. a paper model started from the dense model's pretraining): the encoder alone, the heads fresh.
     """
     init = read_checkpoint(path)
-    ignore = {"pretrained", "num_classes"}
+    # depth_mode only changes how depth is encoded into the input: fine-tuning may switch it (the
+    # bundled recipe's pretraining is RGB-only, where every mode gives the same empty depth channel).
+    ignore = {"pretrained", "num_classes", "depth_mode"}
     mine = {k: v for k, v in model.cfg.to_dict().items() if k not in ignore}
     theirs = {k: v for k, v in init["config"].items() if k not in ignore}
     if mine.get("head") != theirs.get("head"):

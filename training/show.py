@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from service.draw import draw_grasps, draw_legend
-from service.preprocess import PreprocessSpec
+from service.preprocess import DEPTH_MODES, PreprocessSpec
 from training.data.augment import augment, test_view
 from training.data.records import GraspRecord, load_sample
 from training.data.sources import parse_source
@@ -97,6 +97,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--view", choices=VIEWS, default="raw", help="raw image, test-time or augmented network view")
     p.add_argument("--max-grasps", type=int, default=16, help="grasps drawn per image, 0 = all (default 16)")
     p.add_argument("--seed", type=int, default=0, help="seed of the augmented views (default 0)")
+    p.add_argument(
+        "--depth-mode", choices=DEPTH_MODES, default="range", help="depth channel of network views (default range)"
+    )
     return p
 
 
@@ -104,7 +107,7 @@ def main(args: argparse.Namespace) -> Path:
     if args.n < 1:
         raise SystemExit("grasp-show: --n must be at least 1")
     records = pick(parse_source(args.path), args.n)
-    spec = PreprocessSpec()
+    spec = PreprocessSpec(depth_mode=args.depth_mode)
     rng = np.random.default_rng(args.seed)
     tiles = [
         tile(r, args.view, args.size, spec, rng, args.max_grasps) for r in tqdm(records, desc="grasp-show", unit="img")

@@ -13,7 +13,7 @@ import sys
 from typing import Any
 
 from service.decode import HEADS
-from service.preprocess import NORMALIZATIONS
+from service.preprocess import DEPTH_MODES, NORMALIZATIONS
 from training.distributed import World, main_first, process_group
 from training.loop import VALIDATE, NonFiniteLossError, TrainConfig, fit
 from training.models import BACKBONES, ModelConfig, read_checkpoint
@@ -37,6 +37,9 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--input-size", type=int, default=224)
     p.add_argument("--layout", default="rgd", choices=("rgd", "rgbd"))
     p.add_argument("--normalization", default="tflite", choices=NORMALIZATIONS, help="input normalisation")
+    p.add_argument(
+        "--depth-mode", default="range", choices=DEPTH_MODES, help="depth channel: depth range or height above table"
+    )
     p.add_argument("--no-pretrained", action="store_true", help="random init for efficientnet_lite0")
     p.add_argument("--dropout", type=float, default=0.5)
     p.add_argument("--alexnet-width", type=float, default=1.0, help="channel multiplier of the AlexNet convolutions")
@@ -116,6 +119,7 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
         fc_sizes=list(args.fc_sizes),
         head_channels=args.head_channels,
         normalization=args.normalization,
+        depth_mode=args.depth_mode,
     )
     return model_cfg, cfg
 

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from service.decode import HEADS
-from service.preprocess import LAYOUTS, PreprocessSpec
+from service.preprocess import DEPTH_MODES, LAYOUTS, PreprocessSpec
 from training.models.alexnet import AlexNetFeatures, alexnet_feature_size
 from training.models.dense import DenseHead
 from training.models.efficientnet import EfficientNetLite0Features, EfficientNetLite0Pyramid, efficientnet_feature_size
@@ -56,6 +56,7 @@ class ModelConfig:
     head_channels: int = 64
     head_fc: int = 512
     normalization: str = "tflite"  # input normalisation (service.preprocess.NORMALIZATIONS); ablation in README
+    depth_mode: str = "range"  # depth channel encoding (service.preprocess.DEPTH_MODES)
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
@@ -64,6 +65,8 @@ class ModelConfig:
             raise ValueError(f"unknown head {self.head!r}; valid heads: {', '.join(HEADS)}")
         if self.layout not in LAYOUTS:
             raise ValueError(f"unknown layout {self.layout!r}; valid layouts: {', '.join(LAYOUTS)}")
+        if self.depth_mode not in DEPTH_MODES:
+            raise ValueError(f"unknown depth_mode {self.depth_mode!r}; valid depth modes: {', '.join(DEPTH_MODES)}")
         if self.head == "dense" and self.backbone != "efficientnet_lite0":
             raise ValueError("the dense head needs the efficientnet_lite0 encoder's multi-scale features")
         if self.num_classes < 0 or self.grid < 1 or self.input_size < 32:
@@ -79,7 +82,9 @@ class ModelConfig:
 
     def preprocess_spec(self) -> PreprocessSpec:
         """The preprocessing this network expects (stored as the checkpoint's ``preprocess`` entry)."""
-        return PreprocessSpec.for_layout(self.layout, self.normalization, input_size=self.input_size)
+        return PreprocessSpec.for_layout(
+            self.layout, self.normalization, input_size=self.input_size, depth_mode=self.depth_mode
+        )
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], **overrides: Any) -> ModelConfig:
