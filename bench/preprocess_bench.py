@@ -50,6 +50,7 @@ def main(args: argparse.Namespace) -> None:
     depth_png = cv2.imencode(".png", np.round(depth * 1000).astype(np.uint16))[1].tobytes()
     rgb_jpg = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
     spec = pp.PreprocessSpec()
+    table = pp.PreprocessSpec(depth_mode="table")
 
     cases: dict[str, Callable[[], object]] = {
         "PNG rgb + PNG16 depth": lambda: pp.preprocess(pp.decode_rgb(rgb_png), pp.decode_depth(depth_png), spec),
@@ -61,12 +62,13 @@ def main(args: argparse.Namespace) -> None:
         "decode PNG rgb only": lambda: pp.decode_rgb(rgb_png),
         "decode PNG16 depth only": lambda: pp.decode_depth(depth_png),
         "preprocess only (decoded)": lambda: pp.preprocess(rgb, depth, spec),
+        "preprocess only, depth_mode table": lambda: pp.preprocess(rgb, depth, table),
     }
     print(f"{rgb.shape[1]}x{rgb.shape[0]} frame -> {spec.input_size}x{spec.input_size} {spec.layout}, 1 thread")
-    print(f"{'input':32s} {'median ms':>10s} {'p90 ms':>8s}")
+    print(f"{'input':36s} {'median ms':>10s} {'p90 ms':>8s}")
     for name, fn in cases.items():
         med, p90 = timeit(fn, args.repeat)
-        print(f"{name:32s} {med:10.2f} {p90:8.2f}")
+        print(f"{name:36s} {med:10.2f} {p90:8.2f}")
 
 
 if __name__ == "__main__":
