@@ -7,9 +7,13 @@
   values by design, so the int8 model is judged on what it is used for: its
   top-ranked grasp must match the reference's top-ranked grasp under the
   paper's rectangle metric (angle within 30 degrees, IoU > 0.25) on at least
-  ``INT8_MIN_AGREEMENT`` (80 %) of the images, or the export fails. The
-  bound is not 100 % because two MultiGrasp cells with nearly equal scores
-  may swap ranks under quantisation; the accuracy it costs against ground
+  ``INT8_MIN_AGREEMENT`` (80 %) of the images, or the export fails. Where the
+  reference ranks several grasps within ``INT8_TIE`` of its best score, any of
+  them counts as its top grasp: the reference itself does not tell them apart
+  (a barely trained test model's MultiGrasp cells all sat within 0.002 of each
+  other, and which one won was a coin flip between two CPUs' float kernels, not
+  an int8 error). The bound is not 100 % because nearly equal grasps may
+  still swap ranks under quantisation; the accuracy it costs against ground
   truth is what ``grasp-eval`` measures.
 """
 
@@ -28,6 +32,8 @@ from service.geometry import angle_difference, iou, is_correct, params_to_corner
 FP32_ATOL = 1e-3
 FP32_RTOL = 1e-3
 INT8_MIN_AGREEMENT = 0.8
+#: reference grasps scored within this of its best (a probability) are tied with its top grasp
+INT8_TIE = 0.02
 
 Outputs = dict[str, npt.NDArray[np.float32]]
 
@@ -55,6 +61,16 @@ def top_grasps(grasp_out: npt.NDArray[np.float32], head: str, input_size: int) -
     return np.stack([top(g) for g in grasp_out])
 
 
+def tied_top_grasps(grasp_out: npt.NDArray[np.float32], head: str, input_size: int) -> list[npt.NDArray[np.float64]]:
+    """Per sample, ``(K, 5)`` the grasps scored within ``INT8_TIE`` of the best, best first (``(0, 5)`` when
+    there is none)."""
+    out = []
+    for g in grasp_out:
+        params, scores = decode_grasps(head, g, input_size)
+        out.append(params[scores >= scores[0] - INT8_TIE] if len(params) else np.zeros((0, 5)))
+    return out
+
+
 def _top_cell(grasp_out: npt.NDArray[np.float32]) -> int:
     """Index of the highest-scoring cell of one multigrasp output or pixel of a dense quality map (0 for the
     single-grasp direct head)."""
@@ -68,14 +84,18 @@ def top_grasp_agreement(
     """How closely ``test``'s top grasps follow ``reference``'s (both raw outputs of the same inputs).
 
     Keys: ``images``; ``top_grasp_agreement`` (fraction whose top grasp matches the
-    reference's top grasp under the rectangle metric); ``median_centre_px`` and
+    reference's top grasp, or one the reference ties with it, under the rectangle metric);
+    ``reference_ties`` (fraction where the reference ties several grasps); ``median_centre_px`` and
     ``max_centre_px`` (centre distance, network pixels); ``median_angle_deg``;
     ``median_iou``; ``same_top_cell`` (fraction with the same top-ranked cell); and
     ``class_agreement`` (same arg-max class) where there is a class head.
     """
     t = top_grasps(test["grasp"], head, input_size)
     r = top_grasps(reference["grasp"], head, input_size)
-    match = np.array([is_correct(ti, params_to_corners(ri)[None]) for ti, ri in zip(t, r, strict=True)])
+    tied = tied_top_grasps(reference["grasp"], head, input_size)
+    match = np.array(
+        [len(c) > 0 and is_correct(ti, params_to_corners(c)) for ti, c in zip(t, tied, strict=True)], dtype=bool
+    )
     centre = np.linalg.norm(t[:, :2] - r[:, :2], axis=1)
     angle = np.rad2deg(angle_difference(t[:, 2], r[:, 2]))
     ious = np.array([iou(params_to_corners(ti), params_to_corners(ri)) for ti, ri in zip(t, r, strict=True)])
@@ -83,6 +103,7 @@ def top_grasp_agreement(
     report: dict[str, Any] = {
         "images": len(t),
         "same_top_cell": float(same_cell.mean()),
+        "reference_ties": float(np.mean([len(c) > 1 for c in tied])),
         "top_grasp_agreement": float(match.mean()),
         "median_centre_px": float(np.median(centre)),
         "max_centre_px": float(centre.max()),

@@ -1,7 +1,12 @@
 """Static int8 quantisation (QDQ) of an exported fp32 model, calibrated on real preprocessed images.
 
 Activations are uint8 and weights int8 per output channel (``U8S8``), the
-combination onnxruntime's x86 int8 kernels (VNNI/AMX) are fast for; dynamic
+combination onnxruntime's x86 int8 kernels (VNNI/AMX) are fast for, with the
+weights in 7 bits (``reduce_range``): without VNNI (AVX2 alone, as on the AMD
+EPYC host this was measured on), onnxruntime's U8S8 kernels sum pairs of
+u8 x s8 products in 16 bits, which can saturate with full-range weights. There,
+the test export's int8 top grasps moved up to 3.3 network pixels from fp32's
+with full-range weights and under 3 with 7-bit ones. Dynamic
 quantisation is not used, it makes convolutions slower on this CPU (DESIGN.md,
 "Performance notes"). The fp32 file is first run through onnxruntime's
 quantisation pre-processing (shape inference and graph fusions) so that
@@ -77,7 +82,7 @@ def quantize_int8(
             _ArrayReader(input_name, calib),
             quant_format=QuantFormat.QDQ,
             per_channel=True,
-            reduce_range=False,
+            reduce_range=True,  # portable across x86 CPUs (module docstring)
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             calibrate_method=CALIBRATION_METHODS[method],

@@ -60,7 +60,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory, cornell_root: Path) -> 
             "--optimizer",
             "adamw",
             "--lr",
-            "1e-3",
+            "3e-3",  # 1e-3 left the 2 x 2 heatmap flat (cells within 0.01) on an AVX2-only CPU: ranks were ties
             "--val-fraction",
             "0",
             "--workers",
@@ -207,3 +207,17 @@ def test_cli_lists_calibration_choices() -> None:
     with pytest.raises(SystemExit):
         exporter.get_args_parser().parse_args(["x.pt", "--out", "m.onnx", "--calib-method", "bogus"])
     assert isinstance(exporter.get_args_parser(), argparse.ArgumentParser)
+
+
+def test_int8_agreement_accepts_a_grasp_the_reference_ties_with_its_top_one() -> None:
+    ref = np.zeros((1, 7, 2, 2), np.float32)
+    ref[0, 1:3] = 0.5  # every cell's grasp at its centre
+    ref[0, 3:5] = 0.2  # h, w: a fifth of the input side, two cells' grasps apart by more than their size
+    ref[0, 6] = 1.0  # cos: angle 0
+    ref[0, 0] = [[0.0, -3.0], [-3.0, -0.01]]  # cells (0, 0) and (1, 1) within 0.0025 in probability
+    test = ref.copy()
+    test[0, 0] = [[-0.01, -3.0], [-3.0, 0.0]]  # the tie broken the other way
+    assert top_grasp_agreement({"grasp": test}, {"grasp": ref}, "multigrasp", 64)["top_grasp_agreement"] == 1.0
+    ref[0, 0, 1, 1] = -1.0  # now the reference prefers (0, 0) clearly: the other cell is a different grasp
+    report = top_grasp_agreement({"grasp": test}, {"grasp": ref}, "multigrasp", 64)
+    assert report["top_grasp_agreement"] == 0.0 and report["reference_ties"] == 0.0
