@@ -52,6 +52,7 @@ import numpy.typing as npt
 
 from service.errors import DeadlineExceeded, InferenceError, NotReady, Overloaded
 from service.metrics import Metrics
+from service.pools import started_pool
 from service.runtime import Outputs
 
 log = logging.getLogger("service.batcher")
@@ -124,7 +125,7 @@ class MicroBatcher:
     def start(self) -> None:
         if self._task is None:
             self._loop = asyncio.get_running_loop()
-            self._executor = ThreadPoolExecutor(max_workers=self.lanes, thread_name_prefix="inference")
+            self._executor = started_pool(self.lanes, "inference")
             self._task = self._loop.create_task(self._run(), name="micro-batcher")
             self._task.add_done_callback(self._task_ended)
 

@@ -23,7 +23,6 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -37,6 +36,7 @@ from service.decode import decode_categories, decode_grasps
 from service.errors import BadInput, DeadlineExceeded, NotReady, Overloaded, ReloadFailed, TooLarge
 from service.geometry import FloatArray, fold_angle, params_to_corners
 from service.metrics import Metrics
+from service.pools import started_pool
 from service.preprocess import (
     F32,
     U8,
@@ -310,10 +310,10 @@ class Detector:
         self.reloads = 0
         self.metrics = metrics or Metrics()
         self._workers = settings.cpu_threads(settings.preprocess_workers)
-        self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="preprocess")
+        self._pool = started_pool(self._workers, "preprocess")
         # Ranking and poses after a batch: their own threads, so that a finished inference does not queue
         # behind every decode waiting for the pool (the event loop does none of it).
-        self._post_pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="postprocess")
+        self._post_pool = started_pool(self._workers, "postprocess")
         self._upstream = 0
         self._side = 0  # other work of admitted requests on the pool (Detector.offload)
         self.batcher = MicroBatcher(
