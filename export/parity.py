@@ -91,8 +91,8 @@ def top_grasp_agreement(
     ``class_agreement`` (same arg-max class) where there is a class head.
     """
     t = top_grasps(test["grasp"], head, input_size)
-    r = top_grasps(reference["grasp"], head, input_size)
     tied = tied_top_grasps(reference["grasp"], head, input_size)
+    r = np.stack([c[0] if len(c) else np.full(5, np.nan) for c in tied])  # the reference's own top grasps
     match = np.array(
         [len(c) > 0 and is_correct(ti, params_to_corners(c)) for ti, c in zip(t, tied, strict=True)], dtype=bool
     )

@@ -562,7 +562,6 @@ def height_above_table(depth: npt.NDArray[np.float32]) -> F32 | None:
     z = sub[m].astype(np.float64)
     keep = np.ones(z.size, dtype=bool)
     kth = int(_TABLE_KEEP * (z.size - 1))
-    coef = np.zeros(6)
     # A plane first (columns u, v, 1): too stiff to bend towards a raised band, so the refits drop it;
     # then the quadric on the plane's inliers.
     for cols in ([3, 4, 5],) * _TABLE_REFITS + ([0, 1, 2, 3, 4, 5],) * _TABLE_REFITS:
