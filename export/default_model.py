@@ -103,7 +103,10 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
 
     if a.until == "pretrain":
         return {"pretrain": str(pre)}
-    finetune = ["--init", str(pre), "--views", str(a.views), "--depth-dropout", str(a.depth_dropout)]
+    finetune = [
+        "--init", str(pre), "--views", str(a.views), "--depth-dropout", str(a.depth_dropout),
+        "--depth-cutout", str(a.depth_cutout),
+    ]  # fmt: skip
     cv_reports: dict[str, Any] = {}
     if a.cv:
         from training.cv import get_args_parser as cv_parser
@@ -288,6 +291,7 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--finetune-epochs", type=int, default=2)
     p.add_argument("--views", type=int, default=3, help="augmented views per image per fine-tuning epoch")
     p.add_argument("--depth-dropout", type=float, default=0.5)
+    p.add_argument("--depth-cutout", type=float, default=0.0, help="probability a view loses its depth around a grasp")
     p.add_argument(
         "--soup", type=int, default=1, help="fine-tune N times (seeds 0..N-1) and average the weights (a model soup)"
     )

@@ -15,6 +15,7 @@ from training.data.augment import (
     AugmentParams,
     apply_augment,
     augment,
+    cut_depth,
     rotate,
     sample_params,
     test_view,
@@ -125,3 +126,68 @@ def test_depth_dropout_empties_the_depth_channel(cornell_root: Path) -> None:
     # The colour channels and the labels are the same draw either way.
     for a, b in zip(never, always, strict=True):
         np.testing.assert_array_equal(a[..., :2], b[..., :2])
+
+
+def test_cut_depth_empties_a_square_at_a_grasp_and_leaves_the_rest(sample: Sample) -> None:
+    image = RGBD(sample.rgb, sample.depth)
+    before = (sample.depth.copy(), sample.rgb.copy(), np.array(sample.grasps, copy=True))
+    rng = np.random.default_rng(0)
+    cut, g = cut_depth(image, sample.grasps, rng, size=(0.2, 0.2))
+    np.testing.assert_array_equal(sample.depth, before[0])  # the input is not mutated
+    np.testing.assert_array_equal(cut.rgb, before[1])
+    np.testing.assert_array_equal(g, before[2])
+    lost = (sample.depth > 0) & (cut.depth == 0)
+    assert (cut.depth[~lost] == sample.depth[~lost]).all()
+    ys, xs = np.nonzero(lost)
+    side = 0.2 * min(sample.depth.shape)
+    assert xs.max() - xs.min() < side + 1 and ys.max() - ys.min() < side + 1
+    assert lost.sum() > 0.5 * side * side  # Cornell's depth is dense around its objects
+    # The square lies within half a side of some grasp's centre.
+    centre = np.array([xs.mean(), ys.mean()])
+    nearest = np.linalg.norm(np.asarray(sample.grasps).mean(axis=1) - centre, axis=1).min()
+    assert nearest <= side
+
+
+def test_cut_depth_without_grasps_is_a_copy(sample: Sample) -> None:
+    image = RGBD(sample.rgb, sample.depth)
+    cut, g = cut_depth(image, np.zeros((0, 4, 2)), np.random.default_rng(0))
+    np.testing.assert_array_equal(cut.depth, sample.depth)
+    assert cut.depth is not sample.depth and g.shape == (0, 4, 2)
+
+
+def test_depth_cutout_only_touches_depth_and_only_views_that_keep_it(sample: Sample) -> None:
+    spec = PreprocessSpec()
+    plain = [augment(sample, np.random.default_rng(i), spec) for i in range(6)]
+    cut = [augment(sample, np.random.default_rng(i), spec, AugmentConfig(depth_cutout=1.0)) for i in range(6)]
+    for (a, ga), (b, gb) in zip(plain, cut, strict=True):
+        np.testing.assert_array_equal(a[..., :2], b[..., :2])  # the same transform, colour untouched
+        np.testing.assert_array_equal(ga, gb)
+    fewer = [(b[..., 2] > 0).sum() < (a[..., 2] > 0).sum() for (a, _), (b, _) in zip(plain, cut, strict=True)]
+    assert sum(fewer) >= 3  # a square can fall outside the crop
+    dropped = augment(sample, np.random.default_rng(0), spec, AugmentConfig(depth_dropout=1.0, depth_cutout=1.0))
+    assert not dropped[0][..., 2].any()
+
+
+TABLE = PreprocessSpec(depth_mode="table")
+
+
+def test_table_mode_view_without_a_move_is_the_test_view(sample: Sample) -> None:
+    x, g = apply_augment(RGBD(sample.rgb, sample.depth), sample.grasps, AugmentParams(0.0, 0.0, 0.0), TABLE)
+    t, tg = test_view(sample, TABLE)
+    assert t[..., 2].any()
+    np.testing.assert_array_equal(x, t)
+    np.testing.assert_allclose(g, tg, atol=1e-9)
+
+
+def test_table_mode_moves_the_test_views_heights_with_the_pixels(sample: Sample) -> None:
+    """The heights are the test crop's, turned and shifted: nothing from outside that crop comes in."""
+    image = RGBD(sample.rgb, sample.depth)
+    t = test_view(sample, TABLE)[0][..., 2]
+    turned = apply_augment(image, sample.grasps, AugmentParams(0.0, 0.0, np.pi / 2), TABLE)[0][..., 2]
+    # Clockwise on screen by a quarter turn about the crop's centre (the frame's): a pixel permutation.
+    np.testing.assert_array_equal(turned, np.rot90(t, k=-1))
+    shifted = apply_augment(image, sample.grasps, AugmentParams(64.0, 0.0, 0.0), TABLE)[0][..., 2]
+    k = TABLE.input_size / center_crop_box(*sample.rgb.shape[:2], TABLE).side
+    cols = round(64 * k)
+    assert not shifted[:, :cols].any()  # the frame left of the test crop: the table's level, not its own fit
+    np.testing.assert_array_equal(shifted[:, cols:], t[:, :-cols])

@@ -147,6 +147,7 @@ class CVConfig:
     channels_last: bool = True
     freeze_blocks: int = 0
     depth_dropout: float = 0.0
+    depth_cutout: float = 0.0
     eval_no_depth: bool = False  # also test every fold with depth removed (an RGB-only camera)
     soup: int = 1  # finetune: fine-tune each fold this many times (seeds seed..seed+N-1), test their weight average
 
@@ -200,6 +201,7 @@ class CVConfig:
             channels_last=self.channels_last,
             freeze_blocks=self.freeze_blocks,
             depth_dropout=self.depth_dropout,
+            depth_cutout=self.depth_cutout,
             validate="last",
         )
 
@@ -577,6 +579,9 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--no-channels-last", action="store_true")
     p.add_argument("--freeze-blocks", type=int, default=0, help="finetune: freeze the encoder stem and N blocks")
     p.add_argument("--depth-dropout", type=float, default=0.0, help="finetune: probability a view loses its depth")
+    p.add_argument(
+        "--depth-cutout", type=float, default=0.0, help="finetune: probability a view loses its depth around one grasp"
+    )
     p.add_argument("--eval-no-depth", action="store_true", help="also test every fold with its depth removed")
     p.add_argument(
         "--soup", type=int, default=1, help="finetune: N fine-tunings per fold (N seeds), tested as their average"
@@ -625,6 +630,7 @@ def main(args: argparse.Namespace, command: str | None = None) -> dict[str, Any]
         channels_last=not args.no_channels_last,
         freeze_blocks=args.freeze_blocks,
         depth_dropout=args.depth_dropout,
+        depth_cutout=args.depth_cutout,
         eval_no_depth=args.eval_no_depth,
         soup=args.soup,
     )

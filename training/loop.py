@@ -90,6 +90,7 @@ class TrainConfig:
     freeze_blocks: int = 0  # freeze the encoder stem and its first N blocks (efficientnet)
     init: str = ""  # checkpoint whose weights start the run (its config must match), e.g. a pretrained model
     depth_dropout: float = 0.0  # probability that a training view loses its depth
+    depth_cutout: float = 0.0  # probability that a view with depth loses it around one grasp (augment.cut_depth)
     validate: str = "every"  # "every" epoch, or only after the "last"
     val_depth: bool = True  # False: validate as a camera without depth (every view's depth removed)
 
@@ -111,6 +112,7 @@ class TrainConfig:
             max_translation=self.max_translation,
             max_rotation=math.radians(self.max_rotation_deg),
             depth_dropout=self.depth_dropout,
+            depth_cutout=self.depth_cutout,
         )
 
 

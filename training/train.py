@@ -68,6 +68,9 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--freeze-blocks", type=int, default=0, help="freeze the encoder stem and its first N blocks")
     p.add_argument("--init", default="", help="start from this checkpoint's weights (same model config)")
     p.add_argument("--depth-dropout", type=float, default=0.0, help="probability a training view loses its depth")
+    p.add_argument(
+        "--depth-cutout", type=float, default=0.0, help="probability a view with depth loses it around one grasp"
+    )
     p.add_argument("--validate", default="every", choices=VALIDATE, help="validate every epoch or only the last")
     p.add_argument("--val-no-depth", action="store_true", help="validate with depth removed (an RGB-only camera)")
     p.add_argument("--no-progress", action="store_true")
@@ -103,6 +106,7 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
         freeze_blocks=args.freeze_blocks,
         init=args.init,
         depth_dropout=args.depth_dropout,
+        depth_cutout=args.depth_cutout,
         validate=args.validate,
         val_depth=not args.val_no_depth,
     )

@@ -57,6 +57,10 @@ class AugmentConfig:
     max_rotation: float = float(np.pi)  # radians; the angle is uniform in [-max_rotation, max_rotation)
     tries: int = 10  # redraw the transform this often when no grasp centre stays inside the crop
     depth_dropout: float = 0.0  # probability that a view's depth is removed (a camera without depth)
+    # Probability that a view with depth loses it in a square around one grasp centre: the part of an object
+    # the depth camera missed (thin, shiny or dark), so that the model does not take missing depth for no object.
+    depth_cutout: float = 0.0
+    cutout_size: tuple[float, float] = (0.05, 0.25)  # the square's side as a fraction of the image's shorter side
 
 
 @dataclass(frozen=True)
@@ -184,6 +188,26 @@ def drop_depth(image: RGBD, grasps: npt.ArrayLike) -> tuple[RGBD, Corners]:
     return RGBD(image.rgb, np.zeros_like(image.depth)), np.asarray(grasps, dtype=np.float64).copy()
 
 
+def cut_depth(
+    image: RGBD, grasps: npt.ArrayLike, rng: np.random.Generator, size: tuple[float, float] = (0.05, 0.25)
+) -> tuple[RGBD, Corners]:
+    """Depth invalid (0) in a square around a random grasp's centre; the grasps and colour are unchanged.
+
+    The side is uniform in ``size`` times the image's shorter side; the centre is the grasp's, moved by up to
+    half a side, so the square covers a part of the object as often as the whole of it. No grasp: a copy.
+    """
+    g = np.asarray(grasps, dtype=np.float64).reshape(-1, 4, 2)
+    depth = image.depth.copy()
+    if len(g):
+        h, w = image.shape
+        side = rng.uniform(*size) * min(h, w)
+        cx, cy = g[rng.integers(len(g))].mean(axis=0) + rng.uniform(-side / 2, side / 2, size=2)
+        x0, y0 = int(max(0, round(cx - side / 2))), int(max(0, round(cy - side / 2)))
+        x1, y1 = int(min(w, round(cx + side / 2))), int(min(h, round(cy + side / 2)))
+        depth[y0:y1, x0:x1] = 0
+    return RGBD(image.rgb, depth), g.copy()
+
+
 def apply_augment(
     image: RGBD, grasps: npt.ArrayLike, params: AugmentParams, spec: PreprocessSpec, box: CropBox | None = None
 ) -> tuple[U8, Corners]:
@@ -191,12 +215,26 @@ def apply_augment(
 
     The warp renders only the crop's square (the same pixels as warping the whole image and then
     cropping, at a third of the cost on 640 x 480), which is then resized by ``crop_resize``.
+
+    ``depth_mode="table"``: the height above the table is computed on the test-time crop, exactly as the
+    service computes it, and that channel is then moved with the pixels. Fitted after the warp, the table
+    would be fitted to whatever the shift and rotation bring in from the frame's edges (the floor, the back
+    edge of Cornell's table across a corner): bright bands and wedges that no test view has.
     """
     h, w = image.shape
     box = box or center_crop_box(h, w, spec)
-    m = compose(translation_matrix(-box.x0, -box.y0), augment_matrix(params, h, w))
-    moved, g = warp(image, grasps, m, size=(box.side, box.side))
-    return crop(moved, g, CropBox(0, 0, box.side, box.out_size), spec)
+    a = augment_matrix(params, h, w)
+    m = compose(translation_matrix(-box.x0, -box.y0), a)
+    table = spec.depth_mode == "table" and bool(image.depth.any())
+    moved, g = warp(RGBD(image.rgb, np.zeros_like(image.depth)) if table else image, grasps, m, (box.side, box.side))
+    x, g = crop(moved, g, CropBox(0, 0, box.side, box.out_size), spec)
+    if table:
+        still = crop_resize(image.rgb, image.depth, box, spec)[..., -1]  # the depth channel is the last in each layout
+        c = crop_matrix(box)
+        net = compose(c, a, np.asarray(cv2.invertAffineTransform(c), np.float64))  # the same move in network pixels
+        size = (spec.input_size, spec.input_size)
+        x[..., -1] = cv2.warpAffine(still, net, size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+    return x, g
 
 
 def augment(
@@ -213,6 +251,10 @@ def augment(
     # The coin is always drawn, so a view's transform is the same draw whatever the dropout rate.
     if rng.random() < cfg.depth_dropout:
         image, grasps = drop_depth(image, grasps)
+    elif cfg.depth_cutout:
+        cut_rng = rng.spawn(1)[0]  # a stream of its own: the view's transform is the same draw with or without
+        if cut_rng.random() < cfg.depth_cutout:
+            image, grasps = cut_depth(image, grasps, cut_rng, cfg.cutout_size)
     box = view_box(sample, spec)
     out: tuple[U8, Corners] | None = None
     for _ in range(max(1, cfg.tries)):
