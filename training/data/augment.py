@@ -19,7 +19,9 @@ uses the test-time crop box (:func:`~service.preprocess.center_crop_box`) of
 the translated and rotated image, so the random crop is made by moving the
 pixels, never by placing the crop from the labels. Rotated and translated-in
 borders are black RGB and invalid (0) depth; depth is warped with
-nearest-neighbour interpolation so holes stay holes.
+nearest-neighbour interpolation so holes stay holes. With ``depth_mode="table"``
+the depth channel is the test-time crop's height map, moved after it is
+computed (:func:`apply_augment` says why).
 """
 
 from __future__ import annotations
