@@ -142,7 +142,7 @@ def test_cut_depth_empties_a_square_at_a_grasp_and_leaves_the_rest(sample: Sampl
     side = 0.2 * min(sample.depth.shape)
     assert xs.max() - xs.min() < side + 1 and ys.max() - ys.min() < side + 1
     assert lost.sum() > 0.5 * side * side  # Cornell's depth is dense around its objects
-    # The square lies within half a side of some grasp's centre.
+    # The square's centre lies within a side of some grasp's centre (shifted by up to half a side per axis).
     centre = np.array([xs.mean(), ys.mean()])
     nearest = np.linalg.norm(np.asarray(sample.grasps).mean(axis=1) - centre, axis=1).min()
     assert nearest <= side

@@ -147,6 +147,10 @@ def test_wrong_choices_list_the_valid_ones() -> None:
         TrainConfig(optimizer="lbfgs")
     with pytest.raises(SystemExit):
         get_args_parser().parse_args(["--data", "x", "--head", "yolo"])
+    with pytest.raises(ValueError, match="depth_cutout is a probability"):
+        TrainConfig(depth_cutout=1.5)
+    with pytest.raises(ValueError, match="depth_dropout is a probability"):
+        TrainConfig(depth_dropout=-0.1)
 
 
 def test_training_views_are_drawn_per_epoch_and_view(records4: list[GraspRecord]) -> None:

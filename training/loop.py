@@ -105,6 +105,9 @@ class TrainConfig:
             raise ValueError(f"unknown validate {self.validate!r}; valid choices: {', '.join(VALIDATE)}")
         if self.epochs < 1 or self.batch_size < 1 or self.views < 1:
             raise ValueError("epochs, batch_size and views must be at least 1")
+        for name in ("depth_dropout", "depth_cutout"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} is a probability: between 0 and 1, got {getattr(self, name)}")
 
     @property
     def augment(self) -> AugmentConfig:
