@@ -187,7 +187,7 @@ def test_dense_head_overfits_four_images(records4: list[GraspRecord]) -> None:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert losses[-1] < 0.3 * losses[0]
     ev = evaluate(model, [batch], "dense", 96, [])
     assert ev["images"] == 4
