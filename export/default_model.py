@@ -37,7 +37,7 @@ from export.exporter import export_checkpoint, sha256_of
 from export.int8_cv import INT8_MAX_LOSS, calibration_inputs
 from export.onnx_export import ExportError
 from service.card import card_path_for, load_card, save_card
-from service.preprocess import DEPTH_MODES, NORMALIZATIONS
+from service.preprocess import DEPTH_MODES, LAYOUTS, NORMALIZATIONS
 from training.data.sources import parse_sources
 from training.models import completed_epochs
 from training.soup import train_soup
@@ -283,7 +283,7 @@ def get_args_parser() -> argparse.ArgumentParser:
         help="the bundled model's precision; auto: int8 when its cross-validation (--int8-cv) lost at most 1 point",
     )
     p.add_argument("--int8-cv", action="store_true", help="int8 against fp32 on the object-wise Cornell folds")
-    p.add_argument("--layout", default="rgd", choices=("rgd", "rgbd"))
+    p.add_argument("--layout", default="rgd", choices=LAYOUTS)
     p.add_argument("--normalization", default="tflite", choices=NORMALIZATIONS)
     p.add_argument("--depth-mode", default="range", choices=DEPTH_MODES, help="depth range or height above table")
     # The defaults are the bundled model's recipe (README "Accuracy"): each alternative measured scored lower.

@@ -642,6 +642,17 @@ def height_to_u8(depth: npt.NDArray[np.float32], top_percentile: float = 99.5) -
     return out
 
 
+def crop_depth_u8(depth: F32 | StoredDepth, box: CropBox, spec: PreprocessSpec) -> U8:
+    """:func:`crop_resize`'s depth channel alone: ``(H, W)`` metres (or as stored) -> ``(S, S)`` uint8,
+    encoded by ``spec.depth_mode``."""
+    sl = (slice(box.y0, box.y0 + box.side), slice(box.x0, box.x0 + box.side))
+    # Nearest keeps holes as holes instead of blending them into the surface.
+    raw = depth.values if isinstance(depth, StoredDepth) else depth
+    picked = cv2.resize(np.ascontiguousarray(raw[sl]), (spec.input_size,) * 2, interpolation=cv2.INTER_NEAREST)
+    depth_c: F32 = depth.metres(picked) if isinstance(depth, StoredDepth) else np.asarray(picked, dtype=np.float32)
+    return height_to_u8(depth_c) if spec.depth_mode == "table" else depth_to_u8(depth_c, spec.depth_percentiles)
+
+
 def crop_resize(rgb: U8, depth: F32 | StoredDepth, box: CropBox, spec: PreprocessSpec) -> U8:
     """Crop first, then resize and combine: ``(H, W, 3)`` uint8 + ``(H, W)`` metres -> ``(S, S, C)`` uint8.
 
@@ -652,11 +663,7 @@ def crop_resize(rgb: U8, depth: F32 | StoredDepth, box: CropBox, spec: Preproces
     sl = (slice(box.y0, box.y0 + box.side), slice(box.x0, box.x0 + box.side))
     size = (spec.input_size, spec.input_size)
     rgb_c: U8 = np.asarray(cv2.resize(rgb[sl], size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
-    # Nearest keeps holes as holes instead of blending them into the surface.
-    raw = depth.values if isinstance(depth, StoredDepth) else depth
-    picked = cv2.resize(np.ascontiguousarray(raw[sl]), size, interpolation=cv2.INTER_NEAREST)
-    depth_c: F32 = depth.metres(picked) if isinstance(depth, StoredDepth) else np.asarray(picked, dtype=np.float32)
-    d8 = height_to_u8(depth_c) if spec.depth_mode == "table" else depth_to_u8(depth_c, spec.depth_percentiles)
+    d8 = crop_depth_u8(depth, box, spec)
     if spec.layout == "rgd":
         out = rgb_c.copy()
         out[..., 2] = d8

@@ -37,7 +37,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader
 
-from service.preprocess import DEPTH_MODES, NORMALIZATIONS
+from service.preprocess import DEPTH_MODES, LAYOUTS, NORMALIZATIONS
 from training.data.records import GraspRecord
 from training.data.splits import SPLITS, kfold
 from training.evaluation import evaluate
@@ -558,7 +558,7 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--weight-decay", type=float, default=1e-3)
     p.add_argument("--optimizer", default="adamw", choices=OPTIMIZERS)
     p.add_argument("--input-size", type=int, default=224)
-    p.add_argument("--layout", default="rgd", choices=("rgd", "rgbd"))
+    p.add_argument("--layout", default="rgd", choices=LAYOUTS)
     p.add_argument("--grid", type=int, default=7)
     p.add_argument("--head-channels", type=int, default=64)
     p.add_argument("--head-fc", type=int, default=512)

@@ -13,7 +13,7 @@ import sys
 from typing import Any
 
 from service.decode import HEADS
-from service.preprocess import DEPTH_MODES, NORMALIZATIONS
+from service.preprocess import DEPTH_MODES, LAYOUTS, NORMALIZATIONS
 from training.distributed import World, main_first, process_group
 from training.loop import VALIDATE, NonFiniteLossError, TrainConfig, fit
 from training.models import BACKBONES, ModelConfig, read_checkpoint
@@ -35,7 +35,7 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--classify", action="store_true", help="also predict the object category (needs categories)")
     p.add_argument("--grid", type=int, default=7, help="MultiGrasp grid side")
     p.add_argument("--input-size", type=int, default=224)
-    p.add_argument("--layout", default="rgd", choices=("rgd", "rgbd"))
+    p.add_argument("--layout", default="rgd", choices=LAYOUTS)
     p.add_argument("--normalization", default="tflite", choices=NORMALIZATIONS, help="input normalisation")
     p.add_argument(
         "--depth-mode", default="range", choices=DEPTH_MODES, help="depth channel: depth range or height above table"

@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from service.preprocess import F32, U8, CropBox, PreprocessSpec, center_crop_box, crop_resize
+from service.preprocess import F32, U8, CropBox, PreprocessSpec, center_crop_box, crop_depth_u8, crop_resize
 from training.data.records import RGB_ONLY_SOURCES, Corners, Sample
 
 Affine = npt.NDArray[np.float64]  # (2, 3)
@@ -231,10 +231,11 @@ def apply_augment(
     moved, g = warp(RGBD(image.rgb, np.zeros_like(image.depth)) if table else image, grasps, m, (box.side, box.side))
     x, g = crop(moved, g, CropBox(0, 0, box.side, box.out_size), spec)
     if table:
-        still = crop_resize(image.rgb, image.depth, box, spec)[..., -1]  # the depth channel is the last in each layout
+        still = crop_depth_u8(image.depth, box, spec)
         c = crop_matrix(box)
         net = compose(c, a, np.asarray(cv2.invertAffineTransform(c), np.float64))  # the same move in network pixels
         size = (spec.input_size, spec.input_size)
+        # the depth channel is the last in each layout
         x[..., -1] = cv2.warpAffine(still, net, size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
     return x, g
 
