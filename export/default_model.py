@@ -6,6 +6,10 @@ resumable (a stage whose output is complete is skipped; a stage cut short resume
 1. ``pretrain``: the dense head on an ImageNet EfficientNet-Lite0, fine-tuned end to end (the stem and
    first ``--freeze-blocks`` blocks frozen) on ``cornell-crops`` alone: RGB only, data that no fold
    tests. 5 % of its scenes are held out for validation.
+1b. ``warmup`` (with ``--warmup-synthetic N``): from those weights, ``--warmup-epochs`` of ``N`` synthetic
+   RGB-D scenes (:mod:`training.data.synthetic`, grasps correct by construction) beside ``--warmup-crops``
+   crops: the pretraining never sees depth (the crops have none), so without this stage every fold's
+   fine-tuning learns its depth features from its own few dozen RGB-D images.
 2. ``cv`` (with ``--cv``): object-wise and image-wise 5-fold cross-validation on ``cornell/``, each fold
    fine-tuned from the pretrained weights on that fold's training images plus Jacquard, with depth
    dropout, tested with and without depth; then object-wise folds over Jacquard's 7 objects (Cornell
@@ -46,7 +50,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = Path("..") / "shared" / "data"  # relative to the repository: cards never hold this machine's paths
 PRECISIONS = ("fp32", "int8")
 PRECISION_CHOICES = ("auto", *PRECISIONS)
-STAGES = ("pretrain", "cv", "final", "export")
+STAGES = ("pretrain", "warmup", "cv", "final", "export")
 CV_RUNS = ("cornell-object", "jacquard-object", "cornell-image")
 
 
@@ -82,6 +86,14 @@ def recipe_args(a: argparse.Namespace) -> list[str]:
     ]  # fmt: skip
 
 
+def warmup_args(a: argparse.Namespace, init: Path, crops: Path) -> list[str]:
+    """Stage 1b's data and start (the recipe's options are added by the caller)."""
+    return [
+        "--data", f"synthetic:{a.warmup_synthetic}:{a.synthetic_seed}", f"crops[{a.warmup_crops}]:{crops}",
+        "--val-fraction", "0", "--validate", "last", "--views", "1", "--init", str(init),
+    ]  # fmt: skip
+
+
 def build(a: argparse.Namespace) -> dict[str, Any]:
     t0 = time.perf_counter()
     work = Path(a.work)
@@ -103,6 +115,11 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
 
     if a.until == "pretrain":
         return {"pretrain": str(pre)}
+    if a.warmup_synthetic:
+        _progress(f"stage 1b: depth warm-up on {a.warmup_synthetic} synthetic RGB-D scenes + {a.warmup_crops} crops")
+        pre = _train(work / "warmup", warmup_args(a, pre, data / "cornell-crops") + common, a.warmup_epochs)
+    if a.until == "warmup":
+        return {"warmup": str(pre)}
     finetune = [
         "--init", str(pre), "--views", str(a.views), "--depth-dropout", str(a.depth_dropout),
         "--depth-cutout", str(a.depth_cutout),
@@ -174,8 +191,10 @@ def build(a: argparse.Namespace) -> dict[str, Any]:
     version = a.version or dt.date.today().isoformat().replace("-", ".")
     desc = (
         "Dense (pixel-wise) grasp maps from a light decoder over a fine-tuned ImageNet EfficientNet-Lite0 "
-        f"({a.layout.upper()} input); depth optional: pretrained on RGB-only Cornell views, fine-tuned on "
-        "Cornell and Jacquard RGB-D with depth dropout."
+        f"({a.layout.upper()} input, depth as {'height above the table' if a.depth_mode == 'table' else 'range'}); "
+        "depth optional: pretrained on RGB-only Cornell views"
+        + (", warmed up on synthetic RGB-D scenes" if a.warmup_synthetic else "")
+        + ", fine-tuned on Cornell and Jacquard RGB-D with depth dropout."
     )
     candidates: dict[str, Path] = {}
     spec = None  # the fp32 export's (the first): int8 calibrates through the same preprocessing
@@ -288,6 +307,12 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-mode", default="range", choices=DEPTH_MODES, help="depth range or height above table")
     # The defaults are the bundled model's recipe (README "Accuracy"): each alternative measured scored lower.
     p.add_argument("--pretrain-epochs", type=int, default=3)
+    p.add_argument(
+        "--warmup-synthetic", type=int, default=0, help="synthetic RGB-D scenes of the depth warm-up (0: no warm-up)"
+    )
+    p.add_argument("--warmup-crops", type=int, default=600, help="cornell-crops images beside them in the warm-up")
+    p.add_argument("--warmup-epochs", type=int, default=1)
+    p.add_argument("--synthetic-seed", type=int, default=7, help="seed of the warm-up's synthetic scenes")
     p.add_argument("--finetune-epochs", type=int, default=2)
     p.add_argument("--views", type=int, default=3, help="augmented views per image per fine-tuning epoch")
     p.add_argument("--depth-dropout", type=float, default=0.5)

@@ -26,6 +26,7 @@ def test_synthetic_spec_is_cached_and_deterministic(tmp_path: Path) -> None:
     # The spec renders at the default 640 x 480; 3 images keep this to a few seconds.
     a = parse_source("synthetic:3:7", cache_dir=tmp_path)
     assert len(a) == 3 and {r.source for r in a} == {"synthetic"} and all(r.category for r in a)
+    assert all(r.depth_path is not None and r.pcd_path is None for r in a)  # TIFF depth only, no point clouds
     stamp = a[0].pos_path.stat().st_mtime_ns
     b = parse_source("synthetic:3:7", cache_dir=tmp_path)
     assert b == a and b[0].pos_path.stat().st_mtime_ns == stamp  # reused, not regenerated

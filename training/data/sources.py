@@ -73,12 +73,13 @@ def discover(path: str | Path) -> list[GraspRecord]:
 
 def synthetic_root(n: int, seed: int = 0, cache_dir: str | Path | None = None) -> Path:
     """The cache folder of ``n`` synthetic images for ``seed``, generated on first use."""
-    from training.data.synthetic import GENERATOR_VERSION, generate
+    from training.data.synthetic import GENERATOR_VERSION, SynthConfig, generate
 
     root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     out = root / f"synthetic-v{GENERATOR_VERSION}-n{n}-seed{seed}"
     if not (out / SYNTHETIC_MARKER).is_file():
-        generate(out, n=n, seed=seed, progress=False)
+        # Depth as TIFF only: training reads the TIFF, and the ASCII point clouds took 10 s of every 11 (11 MB each).
+        generate(out, n=n, seed=seed, cfg=SynthConfig(depth_files="tiff"), progress=False)
     return out
 
 
