@@ -6,12 +6,12 @@ resumable (a stage whose output is complete is skipped; a stage cut short resume
 1. ``pretrain``: the dense head on an ImageNet EfficientNet-Lite0, fine-tuned end to end (the stem and
    first ``--freeze-blocks`` blocks frozen) on ``cornell-crops`` alone: RGB only, data that no fold
    tests. 5 % of its scenes are held out for validation.
-1b. ``warmup`` (with ``--warmup-synthetic N``): from those weights, ``--warmup-epochs`` of ``N`` synthetic
-   RGB-D scenes (:mod:`training.data.synthetic`, grasps correct by construction) beside ``--warmup-crops``
+1b. ``warmup`` (``--warmup-synthetic N``, 600; 0 skips it): from those weights, ``--warmup-epochs`` of ``N``
+   synthetic RGB-D scenes (:mod:`training.data.synthetic`, grasps correct by construction) beside ``--warmup-crops``
    crops: the pretraining never sees depth (the crops have none), so without this stage every fold's
    fine-tuning learns its depth features from its own few dozen RGB-D images.
 2. ``cv`` (with ``--cv``): object-wise and image-wise 5-fold cross-validation on ``cornell/``, each fold
-   fine-tuned from the pretrained weights on that fold's training images plus Jacquard, with depth
+   fine-tuned from the warmed-up weights on that fold's training images plus Jacquard, with depth
    dropout, tested with and without depth; then object-wise folds over Jacquard's 7 objects (Cornell
    on the training side). Written to ``WORK/cv-cornell/cv.json`` and ``WORK/cv-jacquard/cv.json``.
 3. ``final``: the same fine-tuning on every image of ``cornell/`` and ``jacquard/``.
@@ -276,7 +276,8 @@ def _cv_summary(report: dict[str, Any]) -> dict[str, Any]:
             out[split] = {
                 k: r[k]
                 for k in (
-                    "images", "grasp_accuracy", "fold_accuracies", "no_depth_grasp_accuracy", "no_depth_fold_accuracies"
+                    "images", "grasp_accuracy", "fold_accuracies", "no_depth_grasp_accuracy",
+                    "no_depth_fold_accuracies", "train_seconds",
                 )
                 if k in r
             }  # fmt: skip
@@ -304,18 +305,18 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--int8-cv", action="store_true", help="int8 against fp32 on the object-wise Cornell folds")
     p.add_argument("--layout", default="rgd", choices=LAYOUTS)
     p.add_argument("--normalization", default="tflite", choices=NORMALIZATIONS)
-    p.add_argument("--depth-mode", default="range", choices=DEPTH_MODES, help="depth range or height above table")
+    p.add_argument("--depth-mode", default="table", choices=DEPTH_MODES, help="depth range or height above table")
     # The defaults are the bundled model's recipe (README "Accuracy"): each alternative measured scored lower.
     p.add_argument("--pretrain-epochs", type=int, default=3)
     p.add_argument(
-        "--warmup-synthetic", type=int, default=0, help="synthetic RGB-D scenes of the depth warm-up (0: no warm-up)"
+        "--warmup-synthetic", type=int, default=600, help="synthetic RGB-D scenes of the depth warm-up (0: no warm-up)"
     )
     p.add_argument("--warmup-crops", type=int, default=600, help="cornell-crops images beside them in the warm-up")
     p.add_argument("--warmup-epochs", type=int, default=1)
     p.add_argument("--synthetic-seed", type=int, default=7, help="seed of the warm-up's synthetic scenes")
     p.add_argument("--finetune-epochs", type=int, default=2)
     p.add_argument("--views", type=int, default=3, help="augmented views per image per fine-tuning epoch")
-    p.add_argument("--depth-dropout", type=float, default=0.5)
+    p.add_argument("--depth-dropout", type=float, default=0.3)
     p.add_argument("--depth-cutout", type=float, default=0.0, help="probability a view loses its depth around a grasp")
     p.add_argument(
         "--soup", type=int, default=1, help="fine-tune N times (seeds 0..N-1) and average the weights (a model soup)"

@@ -23,14 +23,29 @@ def finetuned_cv(cornell_root: Path, tmp_path_factory: pytest.TempPathFactory) -
     from training.data.synthetic import generate
 
     generate(synth, n=2, seed=3, progress=False)
-    args = cv_parser().parse_args(
-        ["--data", f"cornell:{cornell_root}", "--extra", f"cornell:{synth}", "--mode", "finetune",
-         "--models", "alexnet/direct", "--alexnet-width", "0.25", "--fc-sizes", "32", "32", "--input-size", "64",
-         "--split", "object", "--folds", "2", "--epochs", "1", "--views", "1", "--batch-size", "16",
-         "--depth-dropout", "0.5", "--soup", "2", "--out", str(out / "run"), "--no-progress"]
-    )  # fmt: skip
-    cv_main(args)
+    cv_main(cv_parser().parse_args(tiny_cv_argv(cornell_root, synth, out / "run")))
     return out / "run"
+
+
+def tiny_cv_argv(cornell_root: Path, synth: Path, out: Path) -> list[str]:
+    return ["--data", f"cornell:{cornell_root}", "--extra", f"cornell:{synth}", "--mode", "finetune",
+            "--models", "alexnet/direct", "--alexnet-width", "0.25", "--fc-sizes", "32", "32", "--input-size", "64",
+            "--split", "object", "--folds", "2", "--epochs", "1", "--views", "1", "--batch-size", "16",
+            "--depth-dropout", "0.5", "--soup", "2", "--out", str(out), "--no-progress"]  # fmt: skip
+
+
+def test_a_rerun_that_only_scores_the_folds_keeps_their_training_time(finetuned_cv: Path, cornell_root: Path) -> None:
+    def fold_seconds(report: dict) -> list[float]:
+        return [f["train_seconds"] for f in report["results"]["alexnet/direct"]["object"]["folds"]]
+
+    first = json.loads((finetuned_cv / "cv.json").read_text())
+    for f, seconds in enumerate(fold_seconds(first)):  # both soup members' epochs
+        members = sorted((finetuned_cv / "alexnet_direct" / "object" / f"fold{f}").glob("seed*/metrics.jsonl"))
+        assert len(members) == 2
+        assert seconds == pytest.approx(sum(json.loads(m.read_text())["seconds"] for m in members)) and seconds > 0
+    again = cv_main(cv_parser().parse_args(tiny_cv_argv(cornell_root, finetuned_cv.parent / "synth", finetuned_cv)))
+    assert fold_seconds(again) == fold_seconds(first)  # trained before: scored, not retrained, same cost
+    assert again["results"]["alexnet/direct"]["object"]["train_seconds"] == pytest.approx(sum(fold_seconds(first)))
 
 
 def test_int8_cv_scores_every_fold_with_training_only_calibration(finetuned_cv: Path) -> None:

@@ -242,6 +242,18 @@ def fold_result(
     }
 
 
+def training_seconds(out: Path) -> float:
+    """Seconds of training recorded under a fold's folder: every epoch of every run there (a soup's members
+    too), whichever invocation of ``grasp-cv`` trained it, so a re-run that only scores the folds still says
+    what they cost."""
+    total = 0.0
+    for path in sorted(Path(out).rglob("metrics.jsonl")):
+        for line in path.read_text().splitlines():
+            if line.strip():
+                total += float(json.loads(line).get("seconds", 0.0))
+    return total
+
+
 def summarize(folds: list[dict[str, Any]]) -> dict[str, Any]:
     n = sum(f["test_images"] for f in folds)
     cls = [f for f in folds if f["class_correct"] is not None]
@@ -259,6 +271,11 @@ def summarize(folds: list[dict[str, Any]]) -> dict[str, Any]:
         if cls
         else None,
         "fold_accuracies": [f["grasp_accuracy"] for f in folds],
+        **(
+            {"train_seconds": sum(f["train_seconds"] for f in folds)}
+            if all("train_seconds" in f for f in folds)
+            else {}
+        ),
         "folds": folds,
     }
 
@@ -448,6 +465,7 @@ def run_finetune(
                 ev = evaluate_fold(model, test_samples, mcfg, fold_cats, depth=True)
                 ids = [r.image_id for r in test_records]
                 result = fold_result(f, len(train_records), ev, time.perf_counter() - t1, ids)
+                result["train_seconds"] = training_seconds(out)
                 if cfg.eval_no_depth:
                     nd = evaluate_fold(model, test_samples, mcfg, fold_cats, depth=False)
                     result["no_depth_grasp_accuracy"] = nd["grasp_accuracy"]
