@@ -513,6 +513,28 @@ def crop_box_at(cx: float, cy: float, height: int, width: int, spec: PreprocessS
 # --------------------------------------------------------------------------- channels
 
 
+def _median(x: npt.NDArray[np.float32]) -> np.float32:
+    """``np.median`` of a non-empty 1-D array, bit for bit, without its overhead (a fifth of this call's cost)."""
+    k = x.size // 2
+    if x.size % 2:
+        return np.float32(np.partition(x, k)[k])
+    p = np.partition(x, (k - 1, k))
+    return np.float32((p[k - 1] + p[k]) / np.float32(2.0))
+
+
+def _percentile(x: npt.NDArray[np.float32], q: float, wide: bool = False) -> np.floating[Any]:
+    """``np.percentile(x, q)`` (its default linear method) of a non-empty 1-D array, bit for bit, at a third of
+    the cost. ``wide``: as numpy computes it for a sequence of ``q`` (the interpolation in float64)."""
+    at = q / 100.0 * (x.size - 1)
+    lo = math.floor(at)
+    hi = min(lo + 1, x.size - 1)
+    p = np.partition(x, (lo, hi)) if hi != lo else np.partition(x, lo)
+    a, b = p[lo], p[hi]
+    t = np.float64(at - lo) if wide else at - lo
+    # numpy's own lerp, which is exact at both ends
+    return b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t
+
+
 def depth_to_u8(depth: npt.NDArray[np.float32], percentiles: tuple[float, float] = (1.0, 99.0)) -> U8:
     """Metres -> uint8: valid pixels spread over ``1..255`` (near bright) between robust percentiles; invalid 0."""
     valid = depth > 0
@@ -522,11 +544,12 @@ def depth_to_u8(depth: npt.NDArray[np.float32], percentiles: tuple[float, float]
     # Percentiles of a 1-in-4 subsample: the same robust range at a quarter of the cost.
     sub = depth[::2, ::2]
     sub_vals = sub[sub > 0]
-    lo, hi = np.percentile(sub_vals if sub_vals.size else depth[valid], percentiles)
-    vals = depth[valid]
+    sample = sub_vals if sub_vals.size else depth[valid]
+    lo, hi = (_percentile(sample, q, wide=True) for q in percentiles)
     span = max(float(hi - lo), 1e-6)
-    scaled = 255.0 - (np.clip(vals, lo, hi) - lo) * (254.0 / span)
-    out[valid] = scaled.astype(np.uint8)
+    # Over the whole crop, then invalid pixels zeroed: cheaper than a gather and a scatter of the valid ones.
+    out = (255.0 - (np.clip(depth, lo, hi) - lo) * (254.0 / span)).astype(np.uint8)
+    out[~valid] = 0
     return out
 
 
@@ -539,7 +562,13 @@ _TABLE_KEEP = 0.7
 
 
 def _quadric_terms(u: npt.NDArray[np.float64], v: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    return np.stack([u * u, v * v, u * v, u, v, np.ones_like(u)], axis=-1)
+    """``(n,)`` pixel coordinates -> ``(6, n)``: the terms u², v², uv, u, v, 1 of the table's quadric."""
+    t = np.empty((6, u.size))
+    np.multiply(u, u, out=t[0])
+    np.multiply(v, v, out=t[1])
+    np.multiply(u, v, out=t[2])
+    t[3], t[4], t[5] = u, v, 1.0
+    return t
 
 
 def height_above_table(depth: npt.NDArray[np.float32]) -> F32 | None:
@@ -558,20 +587,23 @@ def height_above_table(depth: npt.NDArray[np.float32]) -> F32 | None:
     vs, us = np.nonzero(m)
     # Coordinates in units of the crop side keep the normal equations well conditioned.
     scale = 1.0 / max(h, w)
-    a = _quadric_terms(us * (_TABLE_STEP * scale), vs * (_TABLE_STEP * scale))
+    at = _quadric_terms(us * (_TABLE_STEP * scale), vs * (_TABLE_STEP * scale))  # (6, n)
+    a = at.T
     z = sub[m].astype(np.float64)
     keep = np.ones(z.size, dtype=bool)
     kth = int(_TABLE_KEEP * (z.size - 1))
+    coef = np.zeros(6)
     # A plane first (columns u, v, 1): too stiff to bend towards a raised band, so the refits drop it;
     # then the quadric on the plane's inliers.
-    for cols in ([3, 4, 5],) * _TABLE_REFITS + ([0, 1, 2, 3, 4, 5],) * _TABLE_REFITS:
-        coef = np.zeros(6)
-        ak = a[keep][:, cols]
+    for first in (3,) * _TABLE_REFITS + (0,) * _TABLE_REFITS:
+        # Zeroing the trimmed points' terms leaves the sums of the kept ones; a boolean gather of rows costs 3x.
+        wt = at[first:] * keep
+        coef[:first] = 0.0
         try:  # normal equations: a 3x3 or 6x6 solve, a tenth of lstsq's SVD on this small a system
-            coef[cols] = np.linalg.solve(ak.T @ ak, ak.T @ z[keep])
+            coef[first:] = np.linalg.solve(wt @ a[:, first:], wt @ z)
         except np.linalg.LinAlgError:  # degenerate grid (one row or column of valid pixels)
-            coef[cols] = np.linalg.lstsq(ak, z[keep], rcond=None)[0]
-        r = np.abs(z - a @ coef)
+            coef[first:] = np.linalg.lstsq(a[keep][:, first:], z[keep], rcond=None)[0]
+        r = np.abs(z - coef @ at)
         keep = r <= np.partition(r, kth)[kth]
     # The surface is separable into a column term, a row term and the cross term u * v.
     u = np.arange(w, dtype=np.float64) * scale
@@ -599,18 +631,23 @@ def _scenery(raised: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
     table: as bright as the objects, and where a network trusting depth placed its top grasp. An object
     at the crop's edge touches a side over its own width only.
     """
-    n, labels = cv2.connectedComponents(raised.astype(np.uint8), connectivity=4)
+    n, labels = cv2.connectedComponents(raised.view(np.uint8), connectivity=4)
     if n <= 1:
         return np.zeros(raised.shape, dtype=bool)
     h, w = raised.shape
-    run = np.zeros(n, dtype=np.int64)
+    run = np.zeros(n, dtype=bool)
     for side, length in ((labels[0], w), (labels[-1], w), (labels[:, 0], h), (labels[:, -1], h)):
-        counts = np.bincount(side, minlength=n)
-        run = np.maximum(run, np.where(counts > _BORDER_RUN * length, counts, 0))
-    run[0] = 0  # the background label
-    scenery = (run[labels] > 0).astype(np.uint8)
+        run |= np.bincount(side, minlength=n) > _BORDER_RUN * length
+    run[0] = False  # the background label
+    ids = np.flatnonzero(run)
+    if ids.size == 0:  # most crops: nothing runs along a side
+        return np.zeros(raised.shape, dtype=bool)
+    # One comparison per scenery region (there are one or two) is cheaper than a gather over every pixel.
+    scenery = labels == ids[0]
+    for i in ids[1:]:
+        scenery |= labels == i
     # and its rim, which the threshold that found it left out
-    return np.asarray(cv2.dilate(scenery, np.ones((5, 5), np.uint8)) > 0)
+    return np.asarray(cv2.dilate(scenery.view(np.uint8), np.ones((5, 5), np.uint8)) > 0)
 
 
 def height_to_u8(depth: npt.NDArray[np.float32], top_percentile: float = 99.5) -> U8:
@@ -624,21 +661,23 @@ def height_to_u8(depth: npt.NDArray[np.float32], top_percentile: float = 99.5) -
     if height is None:
         return depth_to_u8(depth)
     valid = depth > 0
-    noise = 1.4826 * float(np.median(np.abs(height[valid][::4])))
+    heights = height[valid]
+    noise = 1.4826 * float(_median(np.abs(heights[::4])))
 
     def top_of(vals: npt.NDArray[np.float32]) -> float:
         sample = vals[::4] if vals.size >= 256 else vals
-        return max(float(np.percentile(sample, top_percentile)), 6.0 * noise, 1e-6)
+        return max(float(_percentile(sample, top_percentile)), 6.0 * noise, 1e-6)
 
     height[~valid] = 0.0
-    height[_scenery(height > 0.2 * top_of(height[valid]))] = 0.0
+    height[_scenery(height > 0.2 * top_of(heights))] = 0.0
     # A sensor's speckle (Kinect: a few mm) would be spread into texture the objects do not have.
     height = np.asarray(cv2.medianBlur(height, 5), dtype=np.float32)
     height[height < _NOISE_FLOOR * noise] = 0.0
     vals = height[valid]
     top = top_of(vals)
-    out = np.zeros(depth.shape, dtype=np.uint8)
-    out[valid] = (1.0 + np.clip(vals, 0.0, top) * (254.0 / top)).astype(np.uint8)
+    # Over the whole crop, then invalid pixels zeroed: cheaper than a gather and a scatter of the valid ones.
+    out = (1.0 + np.clip(height, 0.0, top) * (254.0 / top)).astype(np.uint8)
+    out[~valid] = 0
     return out
 
 

@@ -413,3 +413,36 @@ def test_crop_resize_encodes_depth_as_the_spec_says() -> None:
     ranged = pp.crop_resize(rgb, d, box, pp.PreprocessSpec(input_size=64))
     assert np.array_equal(ranged[..., 2], pp.depth_to_u8(picked))
     assert not np.array_equal(out[..., 2], ranged[..., 2])
+
+
+def test_height_to_u8_drops_scenery_along_two_sides() -> None:
+    d = _table((96, 96), tilt=0.2, range_image=False)
+    d[0:8, 20:] -= 0.10  # the back of the table along the top
+    d[20:, 0:8] -= 0.08  # another raised band down the left side, not touching the first
+    d[44:56, 44:56] -= 0.03
+    u = pp.height_to_u8(d)
+    assert u[0:8, 24:].max() <= 3 and u[24:, 0:8].max() <= 3
+    assert u[46:54, 46:54].min() >= 250
+
+
+_floats32 = st.lists(
+    st.floats(-10.0, 10.0, allow_nan=False, width=32) | st.sampled_from([0.0, 1.0, -1.0]), min_size=1, max_size=300
+)
+
+
+@given(_floats32)
+def test_median_is_numpys_bit_for_bit(values: list[float]) -> None:
+    x = np.asarray(values, np.float32)
+    got = pp._median(x)
+    assert got == np.median(x) and got.dtype == np.float32
+
+
+@given(_floats32, st.floats(0.0, 100.0), st.floats(0.0, 100.0))
+def test_percentile_is_numpys_bit_for_bit(values: list[float], q: float, q2: float) -> None:
+    x = np.asarray(values, np.float32)
+    before = x.copy()
+    assert pp._percentile(x, q) == np.percentile(x, q)
+    # A sequence of percentiles interpolates in float64: the range encoding's (1, 99) takes that path.
+    wide = np.percentile(x, (q, q2))
+    assert pp._percentile(x, q, wide=True) == wide[0] and pp._percentile(x, q2, wide=True) == wide[1]
+    assert np.array_equal(x, before)
