@@ -22,7 +22,7 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -43,10 +43,16 @@ from service.preprocess import (
     CropBox,
     ImageDecodeError,
     ImageTooLargeError,
+    PreprocessSpec,
     StoredDepth,
     as_rgb,
+    center_crop_box,
+    combine_channels,
+    crop_depth_u8,
+    crop_rgb,
     decode_rgb,
     decode_stored_depth,
+    normalize,
     preprocess,
     stored_depth,
 )
@@ -145,25 +151,60 @@ def decode_stored(
 ) -> tuple[U8, StoredDepth | F32]:
     """As :func:`decode_images`, but a depth that was sent stays as stored (:class:`StoredDepth`): :func:`prepare`
     converts only the pixels the network sees, with the same result."""
+    rgb_a = decode_rgb_in(rgb, max_pixels)
+    if depth is None:
+        return rgb_a, np.zeros(rgb_a.shape[:2], np.float32)
+    depth_s = decode_depth_in(depth, depth_scale, max_pixels)
+    check_pair(rgb_a, depth_s, depth_s.any_valid())
+    return rgb_a, depth_s
+
+
+@contextlib.contextmanager
+def _client_errors() -> Iterator[None]:
+    """A decoder's errors -> :class:`BadInput` / :class:`TooLarge`, whose messages the client may see."""
     try:
-        rgb_a = decode_rgb(rgb, max_pixels) if isinstance(rgb, bytes) else as_rgb(rgb, max_pixels)
-        if depth is None:
-            return rgb_a, np.zeros(rgb_a.shape[:2], np.float32)
-        if isinstance(depth, bytes):
-            depth_s = decode_stored_depth(depth, depth_scale, max_pixels)
-        else:
-            depth_s = stored_depth(depth, depth_scale, max_pixels)
+        yield
     except ImageTooLargeError as exc:
         raise TooLarge(str(exc)) from None
     except ImageDecodeError as exc:
         raise BadInput(str(exc)) from None
     except cv2.error:  # a codec that throws instead of returning None on corrupt data
         raise BadInput("rgb or depth: corrupt image data") from None
-    if rgb_a.shape[:2] != depth_s.shape[:2]:
-        raise BadInput(f"rgb is {rgb_a.shape[1]}x{rgb_a.shape[0]} but depth is {depth_s.shape[1]}x{depth_s.shape[0]}")
-    if not depth_s.any_valid():
+
+
+def decode_rgb_in(rgb: ImageIn, max_pixels: int) -> U8:
+    """:func:`decode_stored`'s colour half: bytes or raw pixels -> ``(H, W, 3)`` uint8, validated."""
+    with _client_errors():
+        return decode_rgb(rgb, max_pixels) if isinstance(rgb, bytes) else as_rgb(rgb, max_pixels)
+
+
+def decode_depth_in(depth: ImageIn, depth_scale: float | None, max_pixels: int) -> StoredDepth:
+    """:func:`decode_stored`'s depth half (a depth that was sent): bytes or raw pixels -> as stored, validated."""
+    with _client_errors():
+        if isinstance(depth, bytes):
+            return decode_stored_depth(depth, depth_scale, max_pixels)
+        return stored_depth(depth, depth_scale, max_pixels)
+
+
+def check_pair(rgb: U8, depth: StoredDepth, any_valid: bool) -> None:
+    """The checks on a decoded pair, in this order: the same size, then at least one valid depth pixel."""
+    if rgb.shape[:2] != depth.shape[:2]:
+        raise BadInput(f"rgb is {rgb.shape[1]}x{rgb.shape[0]} but depth is {depth.shape[1]}x{depth.shape[0]}")
+    if not any_valid:
         raise BadInput("depth has no valid pixel (all zero, negative or NaN)")
-    return rgb_a, depth_s
+
+
+def _depth_half(
+    depth: ImageIn, depth_scale: float | None, max_pixels: int, spec: PreprocessSpec
+) -> tuple[StoredDepth, bool, U8 | None, float]:
+    """The depth of :meth:`Detector._prepare_split`: -> (as stored, any valid pixel, its channel, decoded at)."""
+    depth_s = decode_depth_in(depth, depth_scale, max_pixels)
+    decoded = time.perf_counter()
+    if not depth_s.any_valid():
+        return depth_s, False, None, decoded
+    # The colour's crop when the sizes match; where they do not, check_pair refuses the pair.
+    box = center_crop_box(depth_s.shape[0], depth_s.shape[1], spec)
+    return depth_s, True, crop_depth_u8(depth_s, box, spec), decoded
 
 
 def prepare(rgb: U8, depth: F32 | StoredDepth, card: ModelCard) -> tuple[F32, CropBox]:
@@ -314,6 +355,8 @@ class Detector:
         # Ranking and poses after a batch: their own threads, so that a finished inference does not queue
         # behind every decode waiting for the pool (the event loop does none of it).
         self._post_pool = started_pool(self._workers, "postprocess")
+        # A frame's depth half beside its colour half (Detector._prepare_split), while decode threads are idle.
+        self._depth_pool = started_pool(self._workers, "depth") if settings.split_decode and self._workers > 1 else None
         self._upstream = 0
         self._side = 0  # other work of admitted requests on the pool (Detector.offload)
         self.batcher = MicroBatcher(
@@ -426,6 +469,8 @@ class Detector:
         await self.batcher.close()
         self._pool.shutdown(wait=False, cancel_futures=True)
         self._post_pool.shutdown(wait=False, cancel_futures=True)
+        if self._depth_pool is not None:
+            self._depth_pool.shutdown(wait=False, cancel_futures=True)
 
     def deadline(self, client_remaining_s: float | None = None, arrived: float | None = None) -> float:
         """Absolute deadline (``time.monotonic()``) for a request that arrived at ``arrived`` (default: now).
@@ -508,9 +553,13 @@ class Detector:
             # Waited too long for a decode thread: decoding now would only spend CPU that fresh requests need.
             raise DeadlineExceeded("the request deadline passed before decoding")
         t0 = time.perf_counter()
-        rgb_a, depth_a = decode_stored(rgb, depth, opts.depth_scale, self.settings.max_image_pixels)
-        t1 = time.perf_counter()
-        tensor, box = preprocess(rgb_a, depth_a, rt.spec)
+        depth_a: StoredDepth | F32
+        if depth is not None and self._depth_pool is not None and self._upstream < self._workers:
+            tensor, box, rgb_a, depth_a, t1 = self._prepare_split(rgb, depth, opts.depth_scale, rt.spec)
+        else:
+            rgb_a, depth_a = decode_stored(rgb, depth, opts.depth_scale, self.settings.max_image_pixels)
+            t1 = time.perf_counter()
+            tensor, box = preprocess(rgb_a, depth_a, rt.spec)
         t2 = time.perf_counter()
         prep = _Prepared(tensor, box, depth_a, t1 - t0, t2 - t1, started=t0, rgb=rgb_a if keep_image else None)
         # No more requests in the pipeline than lanes (and none queued: try_inline checks): nothing to batch
@@ -521,6 +570,27 @@ class Detector:
                 prep.ranked = self._rank(prep.result, prep, opts, rt, depth is not None)
         prep.finished = time.perf_counter()
         return prep
+
+    def _prepare_split(
+        self, rgb: ImageIn, depth: ImageIn, depth_scale: float | None, spec: PreprocessSpec
+    ) -> tuple[F32, CropBox, U8, StoredDepth, float]:
+        """:func:`decode_stored` + :func:`preprocess` with the depth half on another thread: the same tensor, the
+        same errors in the same order, in the time of the slower half. -> (tensor, box, rgb, depth, decoded at)."""
+        assert self._depth_pool is not None
+        max_pixels = self.settings.max_image_pixels
+        job = self._depth_pool.submit(_depth_half, depth, depth_scale, max_pixels, spec)
+        try:
+            rgb_a = decode_rgb_in(rgb, max_pixels)
+        except BaseException:
+            job.cancel()
+            raise
+        rgb_decoded = time.perf_counter()
+        box = center_crop_box(rgb_a.shape[0], rgb_a.shape[1], spec)
+        rgb_c = crop_rgb(rgb_a, box, spec)
+        depth_s, any_valid, d8, depth_decoded = job.result()
+        check_pair(rgb_a, depth_s, any_valid)
+        assert d8 is not None  # any_valid
+        return normalize(combine_channels(rgb_c, d8, spec), spec), box, rgb_a, depth_s, max(rgb_decoded, depth_decoded)
 
     @staticmethod
     def _rank(res: BatchResult, prep: _Prepared, opts: Options, rt: Runtime, depth_used: bool) -> _Ranked:

@@ -699,10 +699,18 @@ def crop_resize(rgb: U8, depth: F32 | StoredDepth, box: CropBox, spec: Preproces
     """
     if rgb.shape[:2] != depth.shape[:2]:
         raise ImageDecodeError(f"rgb is {rgb.shape[1]}x{rgb.shape[0]} but depth is {depth.shape[1]}x{depth.shape[0]}")
+    return combine_channels(crop_rgb(rgb, box, spec), crop_depth_u8(depth, box, spec), spec)
+
+
+def crop_rgb(rgb: U8, box: CropBox, spec: PreprocessSpec) -> U8:
+    """:func:`crop_resize`'s colour channels alone: ``(H, W, 3)`` uint8 -> ``(S, S, 3)`` uint8, area-averaged."""
     sl = (slice(box.y0, box.y0 + box.side), slice(box.x0, box.x0 + box.side))
     size = (spec.input_size, spec.input_size)
-    rgb_c: U8 = np.asarray(cv2.resize(rgb[sl], size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
-    d8 = crop_depth_u8(depth, box, spec)
+    return np.asarray(cv2.resize(rgb[sl], size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+
+
+def combine_channels(rgb_c: U8, d8: U8, spec: PreprocessSpec) -> U8:
+    """``(S, S, 3)`` colour + ``(S, S)`` depth channel -> the network's ``(S, S, C)`` layout (``spec.layout``)."""
     if spec.layout == "rgd":
         out = rgb_c.copy()
         out[..., 2] = d8

@@ -58,6 +58,11 @@ class Settings(BaseSettings):
     preprocess_workers: int = Field(
         default=0, ge=0, description="threads decoding and preprocessing; 0 = the machine's cores"
     )
+    split_decode: bool = Field(
+        default=True,
+        description="while decode threads are idle, decode and encode a frame's depth on a thread of its own, "
+        "beside its colour (lower latency at low load; no effect on a busy server)",
+    )
     stream_window: int = Field(default=4, ge=1, description="frames of one StreamDetect stream processed at once")
 
     max_body_bytes: int = Field(default=32 * 1024 * 1024, ge=1024, description="largest HTTP request body")

@@ -219,3 +219,61 @@ def test_json_bodies_are_parsed_through_run_blocking() -> None:
     req = asyncio.run(main())
     assert calls == ["parse_json_body"]  # the whole parse, base64 included, off the loop
     assert req.rgb == b"x" * 30 and req.depth is None and req.options.top_k == 3
+
+
+@pytest.mark.parametrize("depth_mode", ["range", "table"])
+def test_split_decode_gives_the_sequential_tensor_bit_for_bit(
+    tmp_path: Path, cornell_root: Path, depth_mode: str
+) -> None:
+    from service.pipeline import decode_stored
+    from service.preprocess import PreprocessSpec, preprocess
+
+    spec = PreprocessSpec(depth_mode=depth_mode)
+    settings = Settings(preprocess_workers=2, intra_op_threads=1)
+    det = Detector(OnnxRuntime(make_model(tmp_path, "multigrasp", LABELS), settings), settings)
+    try:
+        assert det._depth_pool is not None
+        for stem in ("01/pcd0100", "01/pcd0193"):
+            rgb_b = (cornell_root / f"{stem}r.png").read_bytes()
+            depth_b = (cornell_root / f"{stem}d.tiff").read_bytes()
+            tensor, box, rgb, depth, _ = det._prepare_split(rgb_b, depth_b, None, spec)
+            want, want_box = preprocess(*decode_stored(rgb_b, depth_b), spec)
+            assert np.array_equal(tensor, want) and box == want_box
+            assert rgb.shape == (480, 640, 3) and depth.shape == (480, 640)
+    finally:
+        _stop_pools(det)
+
+
+def _stop_pools(det: Detector) -> None:
+    for pool in (det._pool, det._post_pool, det._depth_pool):
+        if pool is not None:
+            pool.shutdown()
+
+
+def test_split_decode_refuses_what_decode_stored_refuses_with_the_same_message(tmp_path: Path) -> None:
+    from service.pipeline import decode_stored
+    from service.preprocess import PreprocessSpec
+
+    settings = Settings(preprocess_workers=2, intra_op_threads=1)
+    rt = OnnxRuntime(make_model(tmp_path, "multigrasp", LABELS), settings)
+    det = Detector(rt, settings)
+    rgb, depth = scene(64, 48)
+    cases = [
+        (png(rgb), png(depth[:10])),  # sizes differ
+        (png(rgb), png(np.zeros_like(depth))),  # no valid depth
+        (b"not an image", png(depth)),
+        (png(rgb), b"not an image"),
+        (b"not an image", b"nor this"),  # both bad: the colour's error, as decode_stored raises it
+    ]
+    try:
+        for rgb_b, depth_b in cases:
+            with pytest.raises(BadInput) as want:
+                decode_stored(rgb_b, depth_b)
+            with pytest.raises(BadInput) as got:
+                det._prepare_split(rgb_b, depth_b, None, PreprocessSpec())
+            assert str(got.value) == str(want.value)
+    finally:
+        _stop_pools(det)
+    off = Detector(rt, Settings(preprocess_workers=2, split_decode=False))
+    _stop_pools(off)
+    assert off._depth_pool is None
