@@ -538,9 +538,8 @@ def _percentile(x: npt.NDArray[np.float32], q: float, wide: bool = False) -> np.
 def depth_to_u8(depth: npt.NDArray[np.float32], percentiles: tuple[float, float] = (1.0, 99.0)) -> U8:
     """Metres -> uint8: valid pixels spread over ``1..255`` (near bright) between robust percentiles; invalid 0."""
     valid = depth > 0
-    out = np.zeros(depth.shape, dtype=np.uint8)
     if not valid.any():
-        return out
+        return np.zeros(depth.shape, dtype=np.uint8)
     # Percentiles of a 1-in-4 subsample: the same robust range at a quarter of the cost.
     sub = depth[::2, ::2]
     sub_vals = sub[sub > 0]
