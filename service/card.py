@@ -11,7 +11,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from service.decode import DENSE_MIN_QUALITY, DENSE_NMS_RADIUS, HEADS
+from service.decode import DENSE_MIN_QUALITY, DENSE_NMS_RADIUS, DENSE_SUBPIXEL, HEADS
 from service.preprocess import PreprocessSpec
 
 CARD_FORMAT = "grasp-model-card/1"
@@ -41,6 +41,7 @@ class DenseDecoding(BaseModel):
 
     nms_radius: int = Field(default=DENSE_NMS_RADIUS, ge=0, description="peak neighbourhood and NMS radius, map px")
     min_quality: float = Field(default=DENSE_MIN_QUALITY, ge=0.0, le=1.0, description="weakest peak kept")
+    subpixel: bool = Field(default=DENSE_SUBPIXEL, description="refine each peak's centre within its map pixel")
 
 
 class ModelCard(BaseModel):

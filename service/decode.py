@@ -14,7 +14,8 @@ Output conventions of the models (the ONNX outputs carry the same names):
   inside the graph), ``w, h`` fractions of the input side. Pixel ``(i, j)`` sits at the
   input pixel centre ``((j + 0.5) s - 0.5, (i + 0.5) s - 0.5)``, stride ``s = input / M``.
   Decoded by local maxima of the quality map with non-maximum suppression
-  (:func:`dense_peaks`).
+  (:func:`dense_peaks`); a peak's centre is then moved by a fraction of a map pixel to the
+  vertex of the parabola through it and its neighbours (:func:`subpixel_offsets`).
 * ``class_logits`` (optional): ``(N, C)``.
 
 Decoded grasps are ``(K, 5)`` ``[x, y, theta, h, w]`` in network-input pixels
@@ -36,6 +37,7 @@ DENSE_MAPS = 5
 #: Defaults of the card's ``dense`` entry (:class:`service.card.DenseDecoding`).
 DENSE_NMS_RADIUS = 2
 DENSE_MIN_QUALITY = 0.0
+DENSE_SUBPIXEL = True
 
 
 def sigmoid(x: npt.ArrayLike) -> FloatArray:
@@ -65,16 +67,19 @@ def decode_grasps(
     *,
     nms_radius: int = DENSE_NMS_RADIUS,
     min_quality: float = DENSE_MIN_QUALITY,
+    subpixel: bool = DENSE_SUBPIXEL,
 ) -> tuple[FloatArray, FloatArray]:
     """One sample's ``grasp`` output -> ``(params (K, 5), scores (K,))`` in input pixels, best first.
 
     ``direct`` gives one grasp with score 1.0 (the head has no confidence);
     ``multigrasp`` gives one grasp per cell, scored by its heatmap probability;
     ``dense`` one grasp per quality peak (:func:`dense_peaks`; ``nms_radius`` and
-    ``min_quality`` apply to it only), possibly none (``K = 0``).
+    ``min_quality`` and ``subpixel`` apply to it only), possibly none (``K = 0``).
     """
     if head == "dense":
-        return decode_dense(grasp_out, input_size, top_k, nms_radius=nms_radius, min_quality=min_quality)
+        return decode_dense(
+            grasp_out, input_size, top_k, nms_radius=nms_radius, min_quality=min_quality, subpixel=subpixel
+        )
     g = np.asarray(grasp_out, dtype=np.float64)
     if head == "direct":
         if g.shape != (GRASP_VALUES,):
@@ -228,6 +233,40 @@ def dense_peaks(
     return np.stack([rows[kept], cols[kept]], axis=-1)
 
 
+def _vertex(before: FloatArray, peak: FloatArray, after: FloatArray) -> FloatArray:
+    """Abscissa of the vertex of the parabola through ``(-1, before), (0, peak), (1, after)``, in
+    ``[-0.5, 0.5]``; 0 where the three are no strict maximum (a flat top, a slope) or one is not finite."""
+    curvature = before - 2.0 * peak + after
+    ok = np.isfinite(curvature) & (curvature < 0.0)
+    safe = np.where(ok, curvature, -1.0)
+    # For a maximum (peak >= both) |before - after| <= -curvature, so the vertex is within half a pixel;
+    # the clip only guards rounding.
+    return np.where(ok, np.clip(0.5 * (before - after) / safe, -0.5, 0.5), 0.0)
+
+
+def subpixel_offsets(quality: npt.ArrayLike, rows: npt.ArrayLike, cols: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Sub-pixel refinement of peaks of a quality map ``(H, W)`` at ``rows, cols`` (``(K,)`` each):
+    ``(d_row, d_col)``, each ``(K,)`` in ``[-0.5, 0.5]`` map pixels.
+
+    Along each axis, the vertex of the parabola through the peak and its two neighbours (the
+    quarter-pixel refinement of keypoint heatmaps, without its fixed step). The offset is 0 along an
+    axis where a neighbour is outside the map or not finite, or where the three values are no strict
+    maximum, e.g. in the middle of a flat top. A map pixel is 4 input pixels at stride 4, as much as
+    a small grasp's jaw: the quantised centre alone can cost a grasp its overlap.
+    """
+    q = np.asarray(quality, dtype=np.float64)
+    r = np.asarray(rows, dtype=np.intp)
+    c = np.asarray(cols, dtype=np.intp)
+    if q.ndim != 2:
+        raise ValueError(f"quality map must have shape (H, W), got {q.shape}")
+    padded = np.pad(q, 1, constant_values=np.nan)  # outside the map: no neighbour
+    rp, cp = r + 1, c + 1
+    peak = padded[rp, cp]
+    d_row = _vertex(padded[rp - 1, cp], peak, padded[rp + 1, cp])
+    d_col = _vertex(padded[rp, cp - 1], peak, padded[rp, cp + 1])
+    return d_row, d_col
+
+
 def decode_dense(
     maps: npt.ArrayLike,
     input_size: int,
@@ -235,10 +274,13 @@ def decode_dense(
     *,
     nms_radius: int = DENSE_NMS_RADIUS,
     min_quality: float = DENSE_MIN_QUALITY,
+    subpixel: bool = DENSE_SUBPIXEL,
 ) -> tuple[FloatArray, FloatArray]:
     """One sample's dense maps ``(5, M, M)`` -> ``(params (K, 5), scores (K,))`` in input pixels, best first.
 
-    ``K`` may be 0 (nothing reaches ``min_quality``): arrays of shape ``(0, 5)`` and ``(0,)``.
+    With ``subpixel`` each peak's centre is refined by :func:`subpixel_offsets`; its angle, sizes and
+    score stay those of the peak's own map pixel. ``K`` may be 0 (nothing reaches ``min_quality``):
+    arrays of shape ``(0, 5)`` and ``(0,)``.
     Peaks whose geometry is not finite are dropped (they could not be drawn or sent as JSON).
     """
     g = np.asarray(maps, dtype=np.float64)
@@ -252,10 +294,11 @@ def decode_dense(
     rows, cols = peaks[:, 0], peaks[:, 1]
     stride = input_size / g.shape[2]
     v = g[:, rows, cols]
+    d_row, d_col = subpixel_offsets(quality, rows, cols) if subpixel else (0.0, 0.0)
     params = np.stack(
         [
-            (cols + 0.5) * stride - 0.5,
-            (rows + 0.5) * stride - 0.5,
+            (cols + d_col + 0.5) * stride - 0.5,
+            (rows + d_row + 0.5) * stride - 0.5,
             decode_angle(v[2], v[1]),
             np.maximum(v[4], 0.0) * input_size,
             np.maximum(v[3], 0.0) * input_size,

@@ -37,10 +37,10 @@ def test_dense_card_entry_defaults_and_validation(tmp_path: Path) -> None:
     path = make_model(tmp_path, "dense")
     card = load_card(path)
     assert card.head == "dense" and card.dense is None
-    assert card.decode_options() == {"nms_radius": 2, "min_quality": 0.0}
-    card = load_card(edited(path, dense={"nms_radius": 4}))
-    assert card.decode_options() == {"nms_radius": 4, "min_quality": 0.0}
-    for bad in ({"nms_radius": -1}, {"min_quality": 1.5}, {"nms_raduis": 3}):
+    assert card.decode_options() == {"nms_radius": 2, "min_quality": 0.0, "subpixel": True}
+    card = load_card(edited(path, dense={"nms_radius": 4, "subpixel": False}))
+    assert card.decode_options() == {"nms_radius": 4, "min_quality": 0.0, "subpixel": False}
+    for bad in ({"nms_radius": -1}, {"min_quality": 1.5}, {"nms_raduis": 3}, {"subpixel": "sometimes"}):
         with pytest.raises(CardError, match="dense"):
             load_card(edited(path, dense=bad))
     mg = make_model(tmp_path, "multigrasp", name="mg")

@@ -22,6 +22,23 @@ def test_model_kinds_parse_and_list_the_valid_ones() -> None:
         CVConfig(mode="fast")
 
 
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"depth_dropout": 1.5}, "depth_dropout is a probability"),
+        ({"depth_cutout": -0.1}, "depth_cutout is a probability"),
+        ({"precision": "fp8"}, "valid precisions: fp32, bf16"),
+        ({"soup": 0}, "soup is a number of fine-tunings"),
+        ({"epochs": 0}, "epochs, batch_size and views"),
+    ],
+)
+def test_bad_training_settings_stop_before_any_fold(change: dict[str, object], message: str, tmp_path: Path) -> None:
+    # Checked when the config is built: a run would otherwise find them at its first fine-tuning.
+    with pytest.raises(ValueError, match=message):
+        CVConfig(out=str(tmp_path), **change)
+    assert not any(tmp_path.iterdir())
+
+
 def test_cached_cv_on_cornell_with_training_only_extra_data(cornell_root: Path, tmp_path: Path) -> None:
     synth = tmp_path / "synth"
     from training.data.synthetic import generate

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from service.decode import HEADS, decode_grasps, dense_peaks
+from service.decode import HEADS, decode_grasps, dense_peaks, subpixel_offsets
 from service.geometry import encode_angle
 
 SIDE, INPUT = 56, 224  # stride 4
@@ -170,7 +170,7 @@ def test_negative_radius_is_refused() -> None:
 
 def test_a_normal_map_always_yields_its_global_maximum() -> None:
     g = np.random.default_rng(3).random((5, SIDE, SIDE))
-    params, scores = decode_grasps("dense", g, INPUT, top_k=10)
+    params, scores = decode_grasps("dense", g, INPUT, top_k=10, subpixel=False)  # map pixel centres
     assert scores[0] == g[0].max() and len(scores) == 10
     assert np.all(np.diff(scores) <= 0)
     # Every kept peak is more than the radius away from every other.
@@ -190,3 +190,64 @@ def test_separable_window_max_is_the_window_max(q: np.ndarray, r: int) -> None:
     padded = np.pad(q, r, constant_values=-np.inf)
     direct = np.lib.stride_tricks.sliding_window_view(padded, (2 * r + 1, 2 * r + 1)).max(axis=(-2, -1))
     assert np.array_equal(_window_max(q, r), direct)
+
+
+def test_a_lopsided_peak_moves_towards_its_higher_neighbour() -> None:
+    g = maps()
+    g[0, 10, 29:32] = [0.1, 0.9, 0.5]  # right neighbour higher: the vertex is right of column 30
+    g[0, 9, 30] = g[0, 11, 30] = 0.3  # rows symmetric: no move along them
+    # Vertex of the parabola through (-1, 0.1), (0, 0.9), (1, 0.5): 0.5 * (0.1 - 0.5) / (0.1 - 1.8 + 0.5) = 1/6.
+    params, scores = decode_grasps("dense", g, INPUT)
+    assert params[0, :2] == pytest.approx(((30 + 1 / 6 + 0.5) * 4 - 0.5, 10.5 * 4 - 0.5))
+    assert scores[0] == 0.9  # the peak's own value, not the parabola's
+    plain, _ = decode_grasps("dense", g, INPUT, subpixel=False)
+    assert plain[0, :2] == pytest.approx((30.5 * 4 - 0.5, 10.5 * 4 - 0.5))
+    np.testing.assert_array_equal(plain[0, 2:], params[0, 2:])  # angle and sizes from the same pixel
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.floats(-0.5, 0.5),
+    st.floats(-0.5, 0.5),
+    st.floats(0.01, 0.2),
+    st.floats(0.01, 0.2),
+)
+def test_a_sampled_paraboloid_gives_back_its_vertex(x0: float, y0: float, a: float, b: float) -> None:
+    # A separable paraboloid sampled on the map pixels: the three-point vertex is exact along each axis.
+    rows, cols = np.mgrid[0:SIDE, 0:SIDE].astype(np.float64)
+    r0, c0 = 20, 33
+    q = 1.0 - a * (cols - c0 - x0) ** 2 - b * (rows - r0 - y0) ** 2
+    peak = np.unravel_index(np.argmax(q), q.shape)
+    d_row, d_col = subpixel_offsets(q, [peak[0]], [peak[1]])
+    assert peak[0] + d_row[0] == pytest.approx(r0 + y0, abs=1e-9)
+    assert peak[1] + d_col[0] == pytest.approx(c0 + x0, abs=1e-9)
+    # Mirroring the map mirrors the refined centre.
+    m_row, m_col = subpixel_offsets(q[::-1, ::-1], [SIDE - 1 - peak[0]], [SIDE - 1 - peak[1]])
+    assert (m_row[0], m_col[0]) == pytest.approx((-d_row[0], -d_col[0]), abs=1e-12)
+
+
+def test_no_move_at_the_border_on_a_flat_top_or_beside_nan() -> None:
+    q = np.zeros((8, 8))
+    q[0, 3:6] = [0.2, 0.9, 0.6]  # top row: no neighbour above, so rows stay; columns still refine
+    d_row, d_col = subpixel_offsets(q, [0], [4])
+    assert d_row[0] == 0.0 and d_col[0] > 0.0
+    q = np.zeros((8, 8))
+    q[3:6, 3:6] = 0.7  # a flat top: its middle pixel has equal neighbours
+    assert [float(d[0]) for d in subpixel_offsets(q, [4], [4])] == [0.0, 0.0]
+    q = np.zeros((8, 8))
+    q[4, 3:6] = [np.nan, 0.9, 0.1]
+    q[3, 4], q[5, 4] = 0.1, 0.5
+    d_row, d_col = subpixel_offsets(q, [4], [4])
+    assert d_col[0] == 0.0 and d_row[0] > 0.0
+    # r = 0 makes every pixel a peak, a slope's pixel too: it stays where it is and inside half a pixel.
+    q = np.tile(np.arange(8.0), (8, 1))
+    assert [float(d[0]) for d in subpixel_offsets(q, [4], [4])] == [0.0, 0.0]
+
+
+@settings(max_examples=200, deadline=None)
+@given(hnp.arrays(np.float64, (5, 9, 9), elements=st.floats(0, 1)))
+def test_refined_centres_stay_within_half_a_map_pixel(g: np.ndarray) -> None:
+    refined, s1 = decode_grasps("dense", g, 36, nms_radius=1)
+    plain, s2 = decode_grasps("dense", g, 36, nms_radius=1, subpixel=False)
+    np.testing.assert_array_equal(s1, s2)
+    assert np.all(np.abs(refined[:, :2] - plain[:, :2]) <= 0.5 * 4 + 1e-9)

@@ -161,6 +161,11 @@ class CVConfig:
             raise ValueError(f"unknown optimizer {self.optimizer!r}; valid optimizers: {', '.join(OPTIMIZERS)}")
         for k in self.kinds:
             ModelKind.parse(k, self.backbone)
+        if self.soup < 1:
+            raise ValueError(f"soup is a number of fine-tunings per fold: at least 1, got {self.soup}")
+        # Every fold's training settings, checked now: a bad one would otherwise stop the run at its first
+        # fine-tuning, after the data has loaded.
+        self.train_config(Path(self.out))
 
     def model_config(self, kind: ModelKind, num_classes: int, pretrained: bool = True) -> ModelConfig:
         return ModelConfig(
