@@ -259,12 +259,14 @@ def subpixel_offsets(quality: npt.ArrayLike, rows: npt.ArrayLike, cols: npt.Arra
     c = np.asarray(cols, dtype=np.intp)
     if q.ndim != 2:
         raise ValueError(f"quality map must have shape (H, W), got {q.shape}")
-    padded = np.pad(q, 1, constant_values=np.nan)  # outside the map: no neighbour
+    padded = np.full((q.shape[0] + 2, q.shape[1] + 2), np.nan)  # outside the map: no neighbour
+    padded[1:-1, 1:-1] = q
     rp, cp = r + 1, c + 1
     peak = padded[rp, cp]
-    d_row = _vertex(padded[rp - 1, cp], peak, padded[rp + 1, cp])
-    d_col = _vertex(padded[rp, cp - 1], peak, padded[rp, cp + 1])
-    return d_row, d_col
+    return (
+        _vertex(padded[rp - 1, cp], peak, padded[rp + 1, cp]),
+        _vertex(padded[rp, cp - 1], peak, padded[rp, cp + 1]),
+    )
 
 
 def decode_dense(
