@@ -1,7 +1,8 @@
 """Speed and accuracy of exported models: ms per batch at batch 1, 8, 32, images per second, grasp-eval accuracy.
 
-    python bench/model_bench.py --model fp32=runs/holdout/default-fp32.onnx \
-        --model int8=runs/holdout/default-int8.onnx --data cornell:../shared/data/cornell --holdout-fold 0
+    grasp-export runs/cv/efficientnet_lite0_dense+cls/object/fold0/last.pt --out runs/fold0/fp32.onnx
+    python bench/model_bench.py --model fold0=runs/fold0/fp32.onnx --model default \
+        --data cornell:../shared/data/cornell --holdout-fold 0
 
 * Timing: onnxruntime through the service's runtime (:class:`service.runtime.OnnxRuntime`),
   ``--threads`` intra-op threads (2 by default), real preprocessed images tiled to
@@ -10,9 +11,11 @@
 * Accuracy: :func:`export.eval.evaluate` (what ``grasp-eval`` runs) on the
   evaluation images. With ``--holdout-fold F`` these are the images of
   object-wise fold ``F`` of ``--data`` (:func:`training.data.splits.kfold`,
-  ``--folds``, ``--seed``), the fold that ``python -m export.default_model
-  --holdout-fold F`` leaves out of training: objects the model never saw.
-  Without it, every image of ``--data``.
+  ``--folds``, ``--seed``): the test fold of ``grasp-cv``'s fold ``F``, whose checkpoint
+  was trained without them. Without it, every image of ``--data``. The ``seen`` column is how many
+  of them the model's card says it was trained on (:func:`export.eval.seen_in_training`; ``?`` where
+  the card does not say, as for a fold checkpoint's export): the bundled model was trained on every
+  Cornell and Jacquard image, so its accuracy here is fit, not generalisation.
 
 Prints a Markdown table (and ``--json OUT`` writes the numbers).
 """
@@ -32,7 +35,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from export.eval import evaluate, resolve_model  # noqa: E402
+from export.eval import evaluate, resolve_model, seen_in_training  # noqa: E402
 from export.images import network_inputs  # noqa: E402
 from service.runtime import OnnxRuntime  # noqa: E402
 from service.settings import Settings  # noqa: E402
@@ -108,6 +111,7 @@ def main(args: argparse.Namespace) -> list[dict[str, Any]]:
             "ms_per_batch": {str(b): v for b, v in ms.items()},
             "images_per_s": {str(b): 1000.0 * b / v for b, v in ms.items()},
             "eval_images": ev["images"],
+            "eval_images_seen_in_training": seen_in_training(runtime.card, records),
             "grasp_accuracy": ev["grasp_accuracy"],
             "class_accuracy": ev["class_accuracy"],
             "eval_ms_per_image": ev["ms_per_image"],
@@ -115,24 +119,26 @@ def main(args: argparse.Namespace) -> list[dict[str, Any]]:
         rows.append(row)
         print(f"{row['label']}: {json.dumps({k: v for k, v in row.items() if k != 'path'})}", file=sys.stderr)
     where = (
-        f"object-wise fold {args.holdout_fold} of {args.folds}, seed {args.seed}: objects not trained on"
+        f"object-wise fold {args.holdout_fold} of {args.folds}, seed {args.seed}"
         if args.holdout_fold is not None
         else "all of --data"
     )
-    print(f"\n{len(records)} evaluation images ({where}); {args.threads} onnxruntime threads\n")
+    print(f"\n{len(records)} evaluation images ({where}); {args.threads} onnxruntime threads")
+    print("(seen: how many of them the model's card says it was trained on; unseen objects only at 0)\n")
     bs = args.batch
     head = "| model | precision | MB | " + " | ".join(f"ms @ b{b}" for b in bs) + " | "
-    head += " | ".join(f"img/s @ b{b}" for b in bs) + " | grasp acc | class acc | grasp-eval ms/img |"
+    head += " | ".join(f"img/s @ b{b}" for b in bs) + " | grasp acc | class acc | seen | grasp-eval ms/img |"
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
     for r in rows:
         ca = "n/a" if r["class_accuracy"] is None else f"{100 * r['class_accuracy']:.1f} %"
+        seen = "?" if r["eval_images_seen_in_training"] is None else r["eval_images_seen_in_training"]
         print(
             f"| {r['label']} ({r['backbone']}, {r['head']}) | {r['precision']} | {r['size_mb']:.1f} | "
             + " | ".join(f"{r['ms_per_batch'][str(b)]:.1f}" for b in bs)
             + " | "
             + " | ".join(f"{r['images_per_s'][str(b)]:.0f}" for b in bs)
-            + f" | {100 * r['grasp_accuracy']:.1f} % | {ca} | {r['eval_ms_per_image']:.1f} |"
+            + f" | {100 * r['grasp_accuracy']:.1f} % | {ca} | {seen} | {r['eval_ms_per_image']:.1f} |"
         )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")

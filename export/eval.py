@@ -30,6 +30,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,7 @@ from service.pipeline import check_depth_sent, decode_images, prepare, rank
 from service.runtime import ModelLoadError, OnnxRuntime
 from service.settings import DEFAULT_MODEL, Settings
 from training.data.records import DatasetError, GraspRecord, load_depth
+from training.data.sources import parse_source
 
 
 def resolve_model(model: str | Path | None) -> Path:
@@ -51,6 +53,38 @@ def resolve_model(model: str | Path | None) -> Path:
     if model is None or str(model) == "default":
         return DEFAULT_MODEL
     return Path(model)
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def seen_in_training(card: ModelCard, records: Sequence[GraspRecord], repo: Path = REPO) -> int | None:
+    """How many of ``records`` (by image file) the card's model was trained on, or None when the card does
+    not say or its training data is not on this machine.
+
+    The card's ``training.data.datasets`` are the final run's data specs, with paths relative to the
+    repository as the exporter writes them. Synthetic specs are skipped (rendered scenes, never test data).
+    An accuracy over images the model was trained on measures fit, not objects it never saw.
+    """
+    data = card.training.get("data") if isinstance(card.training, dict) else None
+    specs = (data or {}).get("datasets") if isinstance(data, dict) else None
+    if not specs:
+        return None
+    trained: set[Path] = set()
+    for spec in specs:
+        kind, sep, rest = str(spec).partition(":")
+        if sep and kind.startswith("synthetic"):
+            continue
+        path = rest if sep else str(spec)
+        root = Path(path) if Path(path).is_absolute() else repo / path
+        if not root.exists():
+            return None
+        try:
+            found = parse_source(f"{kind}:{root}" if sep else str(root))
+        except (ValueError, DatasetError):
+            return None
+        trained.update(Path(r.rgb_path).resolve() for r in found)
+    return sum(Path(r.rgb_path).resolve() in trained for r in records)
 
 
 def _inputs(record: GraspRecord, use_depth: bool = True) -> tuple[bytes, bytes | np.ndarray | None]:
@@ -158,6 +192,13 @@ def main(args: argparse.Namespace) -> int:
         return 1
     summary["data"] = str(args.data)
     summary["model"]["path"] = str(path)
+    summary["seen_in_training"] = seen = seen_in_training(runtime.card, records)
+    if seen:
+        print(
+            f"grasp-eval: warning: the model was trained on {seen} of these {summary['images']} images "
+            "(its card's training data): this accuracy is not on unseen objects",
+            file=sys.stderr,
+        )
     ca = summary["class_accuracy"]
     ca_text = "n/a" if ca is None else f"{ca:.1%} of {summary['class_images']}"
     print(

@@ -109,3 +109,28 @@ def test_eval_counts_an_image_without_any_grasp_as_a_miss(cornell_root: Path, tm
     assert rc == 0 and r["images"] == 68
     assert r["grasp_accuracy"] == 0.0 and r["no_grasp_images"] == 68
     assert all(p["top_grasp"] is None and p["score"] is None and not p["correct"] for p in r["per_image"])
+
+
+def test_seen_in_training_counts_the_cards_training_images(
+    tmp_path: Path, cornell_root: Path, jacquard_root: Path
+) -> None:
+    from service.card import load_card
+
+    path = make_model(tmp_path, "dense")
+    cornell, jacquard = discover(cornell_root), discover(jacquard_root)
+    card_json = path.with_suffix(".json")
+
+    def with_training(datasets: list[str] | None) -> int | None:
+        card = json.loads(card_json.read_text())
+        card["training"] = {} if datasets is None else {"data": {"datasets": datasets}}
+        card_json.write_text(json.dumps(card))
+        return grasp_eval.seen_in_training(load_card(path), cornell + jacquard, repo=grasp_eval.REPO)
+
+    # The bundled model's cards name data relative to the repository (../shared/data/...).
+    rel = str(cornell_root.resolve().relative_to(grasp_eval.REPO.parent.resolve()))
+    assert with_training([f"cornell:../{rel}"]) == len(cornell)
+    assert with_training([f"cornell:../{rel}", f"jacquard:{jacquard_root.resolve()}"]) == len(cornell) + len(jacquard)
+    assert with_training(["synthetic:4:1", f"jacquard:{jacquard_root.resolve()}"]) == len(jacquard)
+    assert with_training(None) is None  # the card does not say
+    assert with_training([]) is None
+    assert with_training([f"cornell:{tmp_path / 'not-here'}"]) is None  # not on this machine: unknown, not 0
