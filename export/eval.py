@@ -47,15 +47,14 @@ from service.settings import DEFAULT_MODEL, Settings
 from training.data.records import DatasetError, GraspRecord, load_depth
 from training.data.sources import parse_source
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 def resolve_model(model: str | Path | None) -> Path:
     """``default`` (or nothing) -> the bundled model; else the path given."""
     if model is None or str(model) == "default":
         return DEFAULT_MODEL
     return Path(model)
-
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def seen_in_training(card: ModelCard, records: Sequence[GraspRecord], repo: Path = REPO) -> int | None:
@@ -66,21 +65,20 @@ def seen_in_training(card: ModelCard, records: Sequence[GraspRecord], repo: Path
     repository as the exporter writes them. Synthetic specs are skipped (rendered scenes, never test data).
     An accuracy over images the model was trained on measures fit, not objects it never saw.
     """
-    data = card.training.get("data") if isinstance(card.training, dict) else None
-    specs = (data or {}).get("datasets") if isinstance(data, dict) else None
+    data = card.training.get("data")
+    specs = data.get("datasets") if isinstance(data, dict) else None
     if not specs:
         return None
     trained: set[Path] = set()
-    for spec in specs:
-        kind, sep, rest = str(spec).partition(":")
-        if sep and kind.startswith("synthetic"):
+    for spec in map(str, specs):
+        kind, sep, path = spec.partition(":") if ":" in spec else ("", "", spec)
+        if kind.startswith("synthetic"):
             continue
-        path = rest if sep else str(spec)
-        root = Path(path) if Path(path).is_absolute() else repo / path
+        root = repo / path  # an absolute path stays as it is
         if not root.exists():
             return None
         try:
-            found = parse_source(f"{kind}:{root}" if sep else str(root))
+            found = parse_source(f"{kind}{sep}{root}")
         except (ValueError, DatasetError):
             return None
         trained.update(Path(r.rgb_path).resolve() for r in found)

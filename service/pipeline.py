@@ -196,15 +196,16 @@ def check_pair(rgb: U8, depth: StoredDepth, any_valid: bool) -> None:
 
 def _depth_half(
     depth: ImageIn, depth_scale: float | None, max_pixels: int, spec: PreprocessSpec
-) -> tuple[StoredDepth, bool, U8 | None, float]:
-    """The depth of :meth:`Detector._prepare_split`: -> (as stored, any valid pixel, its channel, decoded at)."""
+) -> tuple[StoredDepth, U8 | None, float]:
+    """The depth of :meth:`Detector._prepare_split`: -> (as stored, its channel or None where no pixel is
+    valid, decoded at)."""
     depth_s = decode_depth_in(depth, depth_scale, max_pixels)
     decoded = time.perf_counter()
     if not depth_s.any_valid():
-        return depth_s, False, None, decoded
+        return depth_s, None, decoded
     # The colour's crop when the sizes match; where they do not, check_pair refuses the pair.
     box = center_crop_box(depth_s.shape[0], depth_s.shape[1], spec)
-    return depth_s, True, crop_depth_u8(depth_s, box, spec), decoded
+    return depth_s, crop_depth_u8(depth_s, box, spec), decoded
 
 
 def prepare(rgb: U8, depth: F32 | StoredDepth, card: ModelCard) -> tuple[F32, CropBox]:
@@ -587,9 +588,9 @@ class Detector:
         rgb_decoded = time.perf_counter()
         box = center_crop_box(rgb_a.shape[0], rgb_a.shape[1], spec)
         rgb_c = crop_rgb(rgb_a, box, spec)
-        depth_s, any_valid, d8, depth_decoded = job.result()
-        check_pair(rgb_a, depth_s, any_valid)
-        assert d8 is not None  # any_valid
+        depth_s, d8, depth_decoded = job.result()
+        check_pair(rgb_a, depth_s, d8 is not None)
+        assert d8 is not None  # check_pair refuses a depth without a valid pixel
         return normalize(combine_channels(rgb_c, d8, spec), spec), box, rgb_a, depth_s, max(rgb_decoded, depth_decoded)
 
     @staticmethod
