@@ -18,11 +18,17 @@ alternating rounds, so that other load on this shared machine weighs on both sid
    threads, ``encode`` the answer), the server's own request time, and what is left: the client and
    the sockets.
 3. **streams**: ``--streams`` raw ``StreamDetect`` streams (one frame in flight each) for ``--duration``
-   seconds: frames/s against the model's best images/s.
+   seconds: frames/s against the model's best images/s, and the server's CPU per frame thread by thread
+   (bench/threadcpu.py: the model, the event loop, decode + preprocess, postprocess, gRPC's C core).
 4. **batching**: ``--clients`` closed-loop HTTP multipart clients, and as many gRPC raw ``Detect``
    clients, against ``on`` and ``off``: req/s and their ratio, beside the model's own batching gain;
-   ``on``'s batch sizes.
-5. ``--profile DIR``: py-spy flame graphs of the ``on`` server under load from ``--profile-clients``
+   the server's CPU per answer thread by thread; ``on``'s batch sizes.
+5. **ceilings**: for each target, what this run's own figures leave room for: the bare pipeline on raw
+   arrays against the model's batch-1 time (a stream cannot be faster than the work it runs); the CPU
+   per frame that 0.7x of the model's best leaves on these cores, against what server and client spent;
+   the gain batching would give if it cut the model's CPU per answer to the model alone's cheapest and
+   nothing else.
+6. ``--profile DIR``: py-spy flame graphs of the ``on`` server under load from ``--profile-clients``
    clients for ``--profile-seconds`` each: ``DIR/{http-multipart,http-json,grpc-raw,grpc-encoded}.svg``.
 
 Payload: Cornell ``pcd0100`` (``../shared/data/cornell/01``) as stored: PNG RGB (402 kB) and float32 TIFF
@@ -52,11 +58,11 @@ from typing import Any
 import grpc
 import httpx
 import numpy as np
-import psutil
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench.threadcpu import by_role, python_thread_names, thread_cpu  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
 from service.pipeline import decode_images, decode_stored, prepare, rank  # noqa: E402
@@ -198,6 +204,25 @@ class StreamCaller:
         self.ch.close()
 
 
+class NullGrpc:
+    """bench/null_grpc.py in a process of its own: gRPC's round trip with no work behind it."""
+
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, str(REPO / "bench" / "null_grpc.py")], stdout=subprocess.PIPE, text=True
+        )
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line.startswith("port "):
+            self.proc.kill()
+            raise RuntimeError(f"bench/null_grpc.py did not start: {line!r}")
+        self.port = int(line.split()[1])
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
+
+
 Caller = Callable[[], None]
 
 
@@ -288,6 +313,61 @@ def closed_loop(
 
 
 # --------------------------------------------------------------------------- the run
+
+
+MODEL_ROLES = ("model: inference threads", "model: onnxruntime workers")
+
+
+def ceilings(result: dict[str, Any], model_b1_ms: float, model_cpu_floor: float, cores: int) -> dict[str, Any]:
+    """What each unmet target leaves room for, from this run's own figures (printed as section 5)."""
+    out: dict[str, Any] = {}
+    lines = []
+    if "latency" in result:
+        bare, null = result["latency"]["bare-raw"], result["latency"]["null-stream"]
+        out["stream_floor_ratio"] = (bare + null) / model_b1_ms
+        lines.append(
+            f"one stream: the work on the raw arrays in-process (the bare pipeline, {bare:.2f} ms) plus gRPC's "
+            f"round trip with no work behind it ({null:.2f} ms) is {bare + null:.2f} ms = "
+            f"{(bare + null) / model_b1_ms:.2f}x the model's batch-1 time (target 1.3x); a frame in flight alone "
+            "cannot overlap the two"
+        )
+    if "streams" in result:
+        st = result["streams"]
+        want = 0.7 * st["model_best_img_s"]
+        budget = cores * 1000 / want
+        srv = st["server_cpu_ms_per_frame"]
+        model = sum(srv.get(k, 0.0) for k in MODEL_ROLES)
+        rest = sum(srv.values()) - model
+        out["streams_cpu_budget_ms_per_frame"] = budget
+        lines.append(
+            f"{st['streams']} streams: 0.7x is {want:.1f} frames/s, which leaves {budget:.1f} CPU ms per frame on "
+            f"{cores} cores for server and client together; spent: model {model:.1f}, the rest of the server "
+            f"{rest:.1f}, the client {st['client_cpu_ms_per_frame']:.1f} (the model alone at its cheapest: "
+            f"{model_cpu_floor:.1f} per image)"
+        )
+    if "batching" in result and "http-multipart" in result["batching"]:
+        off = result["batching"]["http-multipart"]["server_cpu_ms_per_answer_by_thread"]["off"]
+        total = sum(off.values())
+        model = sum(off.get(k, 0.0) for k in MODEL_ROLES)
+        ceiling = total / (total - model + model_cpu_floor)
+        out["batching_http_ceiling"] = ceiling
+        lines.append(
+            f"batching, HTTP: 'off' spends {total:.1f} server CPU ms per answer, {model:.1f} of them in the model; "
+            f"if batching cut the model's share to its cheapest ({model_cpu_floor:.1f}) and nothing else, and both "
+            f"modes kept the cores busy, 'on' would gain {ceiling:.2f}x (target 1.5x)"
+        )
+    if lines:
+        print("\n5. what the unmet targets leave room for (this run's figures):")
+        for line in lines:
+            print("   " + line)
+    return out
+
+
+def cpu_line(ms: dict[str, float], per: str, rate: float) -> str:
+    """Server CPU ms per answer by thread role (bench/threadcpu.py), and the cores that kept busy."""
+    total = sum(ms.values())
+    parts = ", ".join(f"{k} {v:.1f}" for k, v in sorted(ms.items(), key=lambda kv: -kv[1]) if v >= 0.05)
+    return f"server CPU ms per {per} by thread: {parts}; total {total:.1f} ({total * rate / 1000:.2f} cores busy)"
 
 
 def fmt_ms(v: float | None) -> str:
@@ -411,13 +491,16 @@ def main() -> int:
                 curve.setdefault((setup, b), []).append(model_rate(setup, b, max(2, runs // b)))
 
     servers = {"on": Served(model, env), "off": Served(model, {**env, "GRASP_MAX_BATCH_SIZE": "1"})}
+    null = NullGrpc()
+    # The pools' threads and onnxruntime's exist once a server is ready (service/pools.py).
+    names = {m: python_thread_names(srv.pid) for m, srv in servers.items()}
     base_kinds = ("http-multipart", "grpc-stream") if args.baseline else ()
     if args.baseline:
         servers["base"] = Served(model, {}, cwd=args.baseline.resolve())
     try:
         # ---------------------------------------------------------------- 1 + 2: model curve, latency
         curve: dict[tuple[str, int], list[tuple[float, float, float]]] = {}
-        lat: dict[str, list[float]] = {k: [] for k in ("bare-bytes", "bare-raw", *TRANSPORTS)}
+        lat: dict[str, list[float]] = {k: [] for k in ("bare-bytes", "bare-raw", "null-stream", *TRANSPORTS)}
         lat.update({f"base {k}": [] for k in base_kinds})
         stage_d: dict[str, dict[Any, float]] = {k: {} for k in TRANSPORTS}
         n = max(1, args.requests // args.rounds)
@@ -425,12 +508,15 @@ def main() -> int:
         made = {k: callers(k, on, p)() for k in TRANSPORTS} if "latency" not in skip else {}
         if "latency" not in skip:
             made.update({f"base {k}": callers(k, servers["base"], p)() for k in base_kinds})
+            null_stream = StreamCaller(f"127.0.0.1:{null.port}", p.raw_req)
+            made["null-stream"] = (null_stream, null_stream.close)
         for _ in range(args.rounds):
             model_round(curve)
             if "latency" in skip:
                 continue
             lat["bare-bytes"] += samples_ms(bare(p.rgb_bytes, p.depth_bytes), n)
             lat["bare-raw"] += samples_ms(bare(p.rgb, p.depth), n)
+            lat["null-stream"] += samples_ms(made["null-stream"][0], n)
             for k in TRANSPORTS:
                 call = made[k][0]
                 call()  # warm (a stream opens on its first frame)
@@ -495,7 +581,9 @@ def main() -> int:
             print(f"\n2. latency at concurrency 1, median of {n * args.rounds} ({args.rounds} alternating rounds):")
             print(f"   bare pipeline in-process, bytes (decode+preprocess+inference+rank): {med['bare-bytes']:6.2f} ms")
             print(f"   bare pipeline in-process, raw arrays:                                {med['bare-raw']:6.2f} ms")
+            print(f"   gRPC alone, a stream to a server doing nothing (null_grpc.py):     {med['null-stream']:6.2f} ms")
             result["latency"] = {"bare-bytes": med["bare-bytes"], "bare-raw": med["bare-raw"]}
+            result["latency"]["null-stream"] = med["null-stream"]
             hdr = "".join(f"{s[:9]:>10s}" for s in (*STAGE_ORDER, "encode"))
             print(
                 f"   {'transport':15s}{'p50':>8s}{'/bare':>7s}{'/model':>7s}{'mean':>8s}{'server':>8s}{'rest':>7s}{hdr}"
@@ -539,9 +627,18 @@ def main() -> int:
             best_rates: list[float] = []
             errs = 0
             seg = args.duration / args.rounds
+            stream_cpu: dict[str, float] = {}
+            stream_answers = 0
+            stream_client_s = 0.0
             for _ in range(args.rounds):
                 best_rates.append(model_rate(best_setup, best_b, max(3, 48 // best_b))[1])
-                f, e = closed_loop(callers("grpc-stream", on, p), args.streams, seg)
+                answers: list[int] = []
+                c0, cc0 = thread_cpu(on.pid), time.process_time()
+                f, e = closed_loop(callers("grpc-stream", on, p), args.streams, seg, totals=answers)
+                stream_client_s += time.process_time() - cc0
+                for role, v in by_role(c0, thread_cpu(on.pid), names["on"], on.pid).items():
+                    stream_cpu[role] = stream_cpu.get(role, 0.0) + v
+                stream_answers += answers[0]
                 fps.append(f)
                 errs += e
             f_mean, m_mean = statistics.fmean(fps), statistics.fmean(best_rates)
@@ -551,7 +648,12 @@ def main() -> int:
                 f"   {f_mean:.1f} frames/s = {f_mean / m_mean:.2f}x the model's best ({m_mean:.1f} img/s, {best_setup}"
                 f" batch {best_b}, measured between the rounds; target >= 0.7x); errors {errs}; rounds fps/model {per}"
             )
+            per_frame = {k: 1000 * v / max(stream_answers, 1) for k, v in stream_cpu.items()}
+            client_ms = 1000 * stream_client_s / max(stream_answers, 1)
+            print("   " + cpu_line(per_frame, "frame", f_mean) + f"; client {client_ms:.1f}")
             result["streams"] = {
+                "server_cpu_ms_per_frame": per_frame,
+                "client_cpu_ms_per_frame": client_ms,
                 "streams": args.streams,
                 "fps": f_mean,
                 "model_best_img_s": m_mean,
@@ -568,20 +670,23 @@ def main() -> int:
             got: dict[tuple[str, str], list[float]] = {}
             cpu: dict[tuple[str, str], list[tuple[float, float]]] = {}
             errors: dict[tuple[str, str], int] = {}
+            roles_cpu: dict[tuple[str, str], list[Any]] = {}
             before = on.samples()
             for _ in range(args.rounds):
                 for kind in ("http-multipart", "grpc-raw"):
                     for mode in ("on", "off", "base") if kind == "http-multipart" and args.baseline else ("on", "off"):
-                        srv_proc = psutil.Process(servers[mode].pid)
-                        c_srv, c_cli = sum(srv_proc.cpu_times()[:2]), time.process_time()
+                        srv = servers[mode]
+                        c_srv, c_cli = thread_cpu(srv.pid), time.process_time()
                         total: list[int] = []
-                        rps, e = closed_loop(callers(kind, servers[mode], p), args.clients, seg, totals=total)
+                        rps, e = closed_loop(callers(kind, srv, p), args.clients, seg, totals=total)
                         answered = max(total[0], 1)  # every answer, warm-up included, as the CPU time is
+                        roles = by_role(c_srv, thread_cpu(srv.pid), names.get(mode, {}), srv.pid)
+                        acc = roles_cpu.setdefault((kind, mode), [0, {}])
+                        acc[0] += answered
+                        for role, v in roles.items():
+                            acc[1][role] = acc[1].get(role, 0.0) + v
                         cpu.setdefault((kind, mode), []).append(
-                            (
-                                (sum(srv_proc.cpu_times()[:2]) - c_srv) * 1000 / answered,
-                                (time.process_time() - c_cli) * 1000 / answered,
-                            )
+                            (sum(roles.values()) * 1000 / answered, (time.process_time() - c_cli) * 1000 / answered)
                         )
                         got.setdefault((kind, mode), []).append(rps)
                         errors[(kind, mode)] = errors.get((kind, mode), 0) + e
@@ -607,7 +712,14 @@ def main() -> int:
                     f"   {'':15s} CPU ms per answer, server / client: on {c['on'][0]:.1f} / {c['on'][1]:.1f}, "
                     f"off {c['off'][0]:.1f} / {c['off'][1]:.1f}"
                 )
+                by_mode = {
+                    m: {k: 1000 * v / roles_cpu[(kind, m)][0] for k, v in roles_cpu[(kind, m)][1].items()}
+                    for m in ("on", "off")
+                }
+                for m in ("on", "off"):
+                    print(f"   {'':15s} {m:3s} " + cpu_line(by_mode[m], "answer", statistics.fmean(got[(kind, m)])))
                 result["batching"][kind] = {
+                    "server_cpu_ms_per_answer_by_thread": by_mode,
                     "on": r_on,
                     "off": r_off,
                     "ratio": r_on / max(r_off, 1e-9),
@@ -638,11 +750,14 @@ def main() -> int:
             result["batching"]["on_batches"] = {"count": nb, "mean": mean_b}
             sys.stdout.flush()
 
-        # ---------------------------------------------------------------- 5: profiles
+        # ---------------------------------------------------------------- 5: ceilings
+        result["ceilings"] = ceilings(result, ms[1], min(cpu_of.values()), cores)
+
+        # ---------------------------------------------------------------- 6: profiles
         if args.profile is not None:
             spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
             args.profile.mkdir(parents=True, exist_ok=True)
-            print(f"\n5. py-spy flame graphs, {args.profile_clients} clients, {args.profile_seconds:.0f} s each:")
+            print(f"\n6. py-spy flame graphs, {args.profile_clients} clients, {args.profile_seconds:.0f} s each:")
             for kind in ("http-multipart", "http-json", "grpc-raw", "grpc-encoded"):
                 out = args.profile / f"{kind}.svg"
                 rec = subprocess.Popen(
@@ -658,6 +773,7 @@ def main() -> int:
     finally:
         for srv in servers.values():
             srv.close()
+        null.close()
 
     result["load_after"] = os.getloadavg()[0]
     print(f"\nload average after: {os.getloadavg()[0]:.2f}")

@@ -24,8 +24,10 @@ import argparse
 import asyncio
 import contextlib
 import json
+import os
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +42,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: python bench/soak.py
     sys.path.insert(0, str(REPO))
 
+from bench.threadcpu import python_thread_names  # noqa: E402
 from grasp_client.loadtest import LoadConfig, run_load  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
@@ -66,6 +69,24 @@ class Server(ServeProcess):
             "fds": self.ps.num_fds(),
             "threads": self.ps.num_threads(),
         }
+
+    def inventory(self) -> dict[str, dict[str, int]]:
+        """What the fds point at (``socket``, ``pipe``, ``anon_inode:[eventfd]``, a path) and the threads by
+        name, each counted: compared before and after a run, it says what did not come back."""
+        fds: Counter[str] = Counter()
+        with contextlib.suppress(OSError):
+            for fd in os.listdir(f"/proc/{self.pid}/fd"):
+                with contextlib.suppress(OSError):
+                    fds[os.readlink(f"/proc/{self.pid}/fd/{fd}").split(":[")[0]] += 1
+        names = python_thread_names(self.pid)
+        threads: Counter[str] = Counter()
+        for t in self.ps.threads():
+            if t.id in names:
+                threads[names[t.id].rstrip("0123456789")] += 1
+            else:
+                with contextlib.suppress(psutil.Error):
+                    threads["native " + psutil.Process(t.id).name()] += 1
+        return {"fds": dict(fds), "threads": dict(threads)}
 
     def stop(self, timeout: float = 60.0) -> int:
         return super().stop(timeout)
@@ -185,6 +206,10 @@ async def chaos(server: Server, duration_s: float, interval_s: float, out: Chaos
         await asyncio.sleep(interval_s)
 
 
+def _difference(before: dict[str, int], after: dict[str, int]) -> dict[str, int]:
+    return {k: after.get(k, 0) - before.get(k, 0) for k in {*before, *after} if after.get(k, 0) != before.get(k, 0)}
+
+
 async def soak(server: Server, duration_s: float, load: float, interval_s: float, chaos_interval_s: float) -> dict:
     cap = await capacity(server.http)
     rate = max(3.0, load * cap["throughput_rps"])
@@ -196,6 +221,7 @@ async def soak(server: Server, duration_s: float, load: float, interval_s: float
     )
     await asyncio.sleep(1.0)
     start = server.sample()
+    start_inventory = server.inventory()
     samples: list[tuple[float, dict[str, float]]] = []
     t0 = time.perf_counter()
 
@@ -214,13 +240,21 @@ async def soak(server: Server, duration_s: float, load: float, interval_s: float
         chaos(server, duration_s, chaos_interval_s, ch),
     )
     sampling.cancel()
-    # Idle again: connections closed, pools idle. Counts must come back to where they started.
+    # Idle again: connections closed, pools idle. Counts must come back to where they started. gRPC's C core
+    # may add a thread to its own pool (``event_engine``) under load and reclaims one only after it has idled
+    # for 20 s (kIdleThreadLimit, src/core/lib/event_engine/thread_pool/work_stealing_thread_pool.cc), so
+    # waiting 10 s, as before, could fail a server with no leak. Up to 30 s; it returns as soon as they are back.
     after = server.sample()
-    for _ in range(40):
+    for _ in range(120):
         if after["fds"] <= start["fds"] and after["threads"] <= start["threads"]:
             break
         await asyncio.sleep(0.25)
         after = server.sample()
+    # Counts not back: what is left over, for the failure message (the soak test's flake was not reproduced).
+    not_back = None
+    if after["fds"] > start["fds"] or after["threads"] > start["threads"]:
+        now = server.inventory()
+        not_back = {part: _difference(start_inventory[part], now[part]) for part in ("fds", "threads")}
     t = np.array([s[0] for s in samples])
     rss = np.array([s[1]["rss_mib"] for s in samples])
     half = t >= t[-1] / 2 if len(t) else t.astype(bool)
@@ -245,6 +279,7 @@ async def soak(server: Server, duration_s: float, load: float, interval_s: float
         "rss_peak_growth_second_half_mib": growth,
         "fds": {"start": start["fds"], "max": max(s[1]["fds"] for s in samples), "after": after["fds"]},
         "threads": {"start": start["threads"], "max": max(s[1]["threads"] for s in samples), "after": after["threads"]},
+        "not_back": not_back,
         "samples": [{"t": round(a, 1), **b} for a, b in samples],
     }
 

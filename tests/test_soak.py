@@ -30,8 +30,8 @@ def test_soak_no_errors_no_leaks(tmp_path: Path) -> None:
     for kind, k in r["requests"].items():
         assert k["sent"] > 0 and k["errors"] == 0, (kind, k)
     assert r["chaos_errors"] == [] and r["cancelled_streams"] > 5 and r["disconnects"] > 5
-    assert r["fds"]["after"] <= r["fds"]["start"], r["fds"]
-    assert r["threads"]["after"] <= r["threads"]["start"], r["threads"]
+    assert r["fds"]["after"] <= r["fds"]["start"], (r["fds"], r["not_back"])
+    assert r["threads"]["after"] <= r["threads"]["start"], (r["threads"], r["not_back"])
     # RSS rises for the first minute or two (allocator arenas and onnxruntime's arena reach their working size),
     # then swings +-10 MiB. A leak keeps raising the peak: leaking one request's 2 MiB of buffers per cancelled
     # stream or disconnect alone would add > 25 MiB between the halves. The slope is reported (README, 10 min).
