@@ -49,6 +49,15 @@ from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
 from service.livestats import buckets_from_metrics_text, quantile_bucket  # noqa: E402
 from tests.launcher import ServeProcess  # noqa: E402
 
+#: The OS name of the threads of gRPC's C-core pool (its work-stealing thread pool).
+GRPC_POOL_THREAD = "event_engine"
+#: How many threads that pool may keep beyond its start count. It adds one when its threads stay busy,
+#: and reclaims one only after 20 s idle and never below its reserve (kIdleThreadLimit and the lifeguard in
+#: grpc's src/core/lib/event_engine/thread_pool/work_stealing_thread_pool.cc). The CI soak, in a fresh
+#: clone's `make test`, once ended with one more than it started with, still 30 s after the load. A thread
+#: leaked per request, per cancelled stream or per disconnect would add dozens.
+GRPC_POOL_SLACK = 2
+
 
 class Server(ServeProcess):
     """``grasp-serve`` on free ports (tests/launcher.py), at ``nice`` 5, with its memory, fds and threads sampled.
@@ -64,10 +73,16 @@ class Server(ServeProcess):
         self.ps = psutil.Process(self.pid)
 
     def sample(self) -> dict[str, float]:
+        """RSS, fds, and threads: the server's own, and gRPC's C-core pool (``event_engine``) apart."""
+        grpc_pool = 0
+        for t in self.ps.threads():
+            with contextlib.suppress(psutil.Error):
+                grpc_pool += psutil.Process(t.id).name() == GRPC_POOL_THREAD
         return {
             "rss_mib": self.ps.memory_info().rss / 2**20,
             "fds": self.ps.num_fds(),
-            "threads": self.ps.num_threads(),
+            "threads": self.ps.num_threads() - grpc_pool,
+            "grpc_pool_threads": grpc_pool,
         }
 
     def inventory(self) -> dict[str, dict[str, int]]:
@@ -240,19 +255,25 @@ async def soak(server: Server, duration_s: float, load: float, interval_s: float
         chaos(server, duration_s, chaos_interval_s, ch),
     )
     sampling.cancel()
-    # Idle again: connections closed, pools idle. Counts must come back to where they started. gRPC's C core
-    # may add a thread to its own pool (``event_engine``) under load and reclaims one only after it has idled
-    # for 20 s (kIdleThreadLimit, src/core/lib/event_engine/thread_pool/work_stealing_thread_pool.cc), so
-    # waiting 10 s, as before, could fail a server with no leak. Up to 30 s; it returns as soon as they are back.
+
+    # Idle again: connections closed, pools idle. Counts must come back to where they started (gRPC's own
+    # pool to within GRPC_POOL_SLACK). Up to 30 s, past gRPC's 20 s idle-thread limit; it stops once they are.
+    def back(now: dict[str, float]) -> bool:
+        return (
+            now["fds"] <= start["fds"]
+            and now["threads"] <= start["threads"]
+            and now["grpc_pool_threads"] <= start["grpc_pool_threads"] + GRPC_POOL_SLACK
+        )
+
     after = server.sample()
     for _ in range(120):
-        if after["fds"] <= start["fds"] and after["threads"] <= start["threads"]:
+        if back(after):
             break
         await asyncio.sleep(0.25)
         after = server.sample()
-    # Counts not back: what is left over, for the failure message (the soak test's flake was not reproduced).
+    # What is left over, by fd kind and thread name, for the failure message.
     not_back = None
-    if after["fds"] > start["fds"] or after["threads"] > start["threads"]:
+    if not back(after):
         now = server.inventory()
         not_back = {part: _difference(start_inventory[part], now[part]) for part in ("fds", "threads")}
     t = np.array([s[0] for s in samples])
@@ -279,6 +300,12 @@ async def soak(server: Server, duration_s: float, load: float, interval_s: float
         "rss_peak_growth_second_half_mib": growth,
         "fds": {"start": start["fds"], "max": max(s[1]["fds"] for s in samples), "after": after["fds"]},
         "threads": {"start": start["threads"], "max": max(s[1]["threads"] for s in samples), "after": after["threads"]},
+        "grpc_pool_threads": {
+            "start": start["grpc_pool_threads"],
+            "max": max(s[1]["grpc_pool_threads"] for s in samples),
+            "after": after["grpc_pool_threads"],
+            "slack": GRPC_POOL_SLACK,
+        },
         "not_back": not_back,
         "samples": [{"t": round(a, 1), **b} for a, b in samples],
     }
@@ -306,7 +333,9 @@ def print_soak(r: dict[str, Any]) -> None:
     )
     print(
         f"  fds start {r['fds']['start']} max {r['fds']['max']} after {r['fds']['after']}; "
-        f"threads start {r['threads']['start']} max {r['threads']['max']} after {r['threads']['after']}"
+        f"threads start {r['threads']['start']} max {r['threads']['max']} after {r['threads']['after']}; "
+        f"gRPC's pool start {r['grpc_pool_threads']['start']} max {r['grpc_pool_threads']['max']} "
+        f"after {r['grpc_pool_threads']['after']}"
     )
 
 

@@ -32,6 +32,9 @@ def test_soak_no_errors_no_leaks(tmp_path: Path) -> None:
     assert r["chaos_errors"] == [] and r["cancelled_streams"] > 5 and r["disconnects"] > 5
     assert r["fds"]["after"] <= r["fds"]["start"], (r["fds"], r["not_back"])
     assert r["threads"]["after"] <= r["threads"]["start"], (r["threads"], r["not_back"])
+    # gRPC's C-core pool grows under load and keeps a thread or two (bench/soak.py GRPC_POOL_SLACK).
+    pool = r["grpc_pool_threads"]
+    assert pool["after"] <= pool["start"] + pool["slack"], (pool, r["not_back"])
     # RSS rises for the first minute or two (allocator arenas and onnxruntime's arena reach their working size),
     # then swings +-10 MiB. A leak keeps raising the peak: leaking one request's 2 MiB of buffers per cancelled
     # stream or disconnect alone would add > 25 MiB between the halves. The slope is reported (README, 10 min).
