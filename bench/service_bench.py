@@ -62,7 +62,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bench.threadcpu import by_role, python_thread_names, thread_cpu  # noqa: E402
+from bench.threadcpu import MODEL_ROLES, by_role, python_thread_names, thread_cpu  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
 from service.pipeline import decode_images, decode_stored, prepare, rank  # noqa: E402
@@ -312,10 +312,41 @@ def closed_loop(
     return sum(counts) / duration, sum(errors)
 
 
+@dataclass
+class LoadCPU:
+    """Answers, and the CPU seconds spent on them: the server's by thread role, the client's (this process)."""
+
+    answers: int = 0
+    server_s: dict[str, float] = field(default_factory=dict)
+    client_s: float = 0.0
+
+    def server_ms(self) -> dict[str, float]:
+        return {k: 1000 * v / max(self.answers, 1) for k, v in self.server_s.items()}
+
+    def client_ms(self) -> float:
+        return 1000 * self.client_s / max(self.answers, 1)
+
+
+def measured_loop(
+    make: Callable[[], tuple[Caller, Callable[[], None]]],
+    concurrency: int,
+    duration: float,
+    srv: Served,
+    names: dict[int, str],
+    acc: LoadCPU,
+) -> tuple[float, int]:
+    """:func:`closed_loop`, adding its answers (warm-up included, as the CPU time is) and CPU to ``acc``."""
+    total: list[int] = []
+    c_srv, c_cli = thread_cpu(srv.pid), time.process_time()
+    rps, errors = closed_loop(make, concurrency, duration, totals=total)
+    acc.client_s += time.process_time() - c_cli
+    for role, v in by_role(c_srv, thread_cpu(srv.pid), names, srv.pid).items():
+        acc.server_s[role] = acc.server_s.get(role, 0.0) + v
+    acc.answers += total[0]
+    return rps, errors
+
+
 # --------------------------------------------------------------------------- the run
-
-
-MODEL_ROLES = ("model: inference threads", "model: onnxruntime workers")
 
 
 def ceilings(result: dict[str, Any], model_b1_ms: float, model_cpu_floor: float, cores: int) -> dict[str, Any]:
@@ -627,18 +658,10 @@ def main() -> int:
             best_rates: list[float] = []
             errs = 0
             seg = args.duration / args.rounds
-            stream_cpu: dict[str, float] = {}
-            stream_answers = 0
-            stream_client_s = 0.0
+            stream_cpu = LoadCPU()
             for _ in range(args.rounds):
                 best_rates.append(model_rate(best_setup, best_b, max(3, 48 // best_b))[1])
-                answers: list[int] = []
-                c0, cc0 = thread_cpu(on.pid), time.process_time()
-                f, e = closed_loop(callers("grpc-stream", on, p), args.streams, seg, totals=answers)
-                stream_client_s += time.process_time() - cc0
-                for role, v in by_role(c0, thread_cpu(on.pid), names["on"], on.pid).items():
-                    stream_cpu[role] = stream_cpu.get(role, 0.0) + v
-                stream_answers += answers[0]
+                f, e = measured_loop(callers("grpc-stream", on, p), args.streams, seg, on, names["on"], stream_cpu)
                 fps.append(f)
                 errs += e
             f_mean, m_mean = statistics.fmean(fps), statistics.fmean(best_rates)
@@ -648,8 +671,7 @@ def main() -> int:
                 f"   {f_mean:.1f} frames/s = {f_mean / m_mean:.2f}x the model's best ({m_mean:.1f} img/s, {best_setup}"
                 f" batch {best_b}, measured between the rounds; target >= 0.7x); errors {errs}; rounds fps/model {per}"
             )
-            per_frame = {k: 1000 * v / max(stream_answers, 1) for k, v in stream_cpu.items()}
-            client_ms = 1000 * stream_client_s / max(stream_answers, 1)
+            per_frame, client_ms = stream_cpu.server_ms(), stream_cpu.client_ms()
             print("   " + cpu_line(per_frame, "frame", f_mean) + f"; client {client_ms:.1f}")
             result["streams"] = {
                 "server_cpu_ms_per_frame": per_frame,
@@ -668,26 +690,14 @@ def main() -> int:
         if "batching" not in skip:
             seg = args.duration / args.rounds
             got: dict[tuple[str, str], list[float]] = {}
-            cpu: dict[tuple[str, str], list[tuple[float, float]]] = {}
             errors: dict[tuple[str, str], int] = {}
-            roles_cpu: dict[tuple[str, str], list[Any]] = {}
+            load_cpu: dict[tuple[str, str], LoadCPU] = {}
             before = on.samples()
             for _ in range(args.rounds):
                 for kind in ("http-multipart", "grpc-raw"):
                     for mode in ("on", "off", "base") if kind == "http-multipart" and args.baseline else ("on", "off"):
-                        srv = servers[mode]
-                        c_srv, c_cli = thread_cpu(srv.pid), time.process_time()
-                        total: list[int] = []
-                        rps, e = closed_loop(callers(kind, srv, p), args.clients, seg, totals=total)
-                        answered = max(total[0], 1)  # every answer, warm-up included, as the CPU time is
-                        roles = by_role(c_srv, thread_cpu(srv.pid), names.get(mode, {}), srv.pid)
-                        acc = roles_cpu.setdefault((kind, mode), [0, {}])
-                        acc[0] += answered
-                        for role, v in roles.items():
-                            acc[1][role] = acc[1].get(role, 0.0) + v
-                        cpu.setdefault((kind, mode), []).append(
-                            (sum(roles.values()) * 1000 / answered, (time.process_time() - c_cli) * 1000 / answered)
-                        )
+                        srv, acc = servers[mode], load_cpu.setdefault((kind, mode), LoadCPU())
+                        rps, e = measured_loop(callers(kind, srv, p), args.clients, seg, srv, names.get(mode, {}), acc)
                         got.setdefault((kind, mode), []).append(rps)
                         errors[(kind, mode)] = errors.get((kind, mode), 0) + e
             nb, mean_b, buckets = batch_counts(delta(on.samples(), before))
@@ -707,15 +717,12 @@ def main() -> int:
                     f"= {r_on / max(r_off, 1e-9):.2f}x"
                     f" (per round {per}); errors {errors[(kind, 'on')]}/{errors[(kind, 'off')]}"
                 )
-                c = {m: [statistics.fmean(x[i] for x in cpu[(kind, m)]) for i in (0, 1)] for m in ("on", "off")}
+                by_mode = {m: load_cpu[(kind, m)].server_ms() for m in ("on", "off")}
+                c = {m: (sum(by_mode[m].values()), load_cpu[(kind, m)].client_ms()) for m in ("on", "off")}
                 print(
                     f"   {'':15s} CPU ms per answer, server / client: on {c['on'][0]:.1f} / {c['on'][1]:.1f}, "
                     f"off {c['off'][0]:.1f} / {c['off'][1]:.1f}"
                 )
-                by_mode = {
-                    m: {k: 1000 * v / roles_cpu[(kind, m)][0] for k, v in roles_cpu[(kind, m)][1].items()}
-                    for m in ("on", "off")
-                }
                 for m in ("on", "off"):
                     print(f"   {'':15s} {m:3s} " + cpu_line(by_mode[m], "answer", statistics.fmean(got[(kind, m)])))
                 result["batching"][kind] = {

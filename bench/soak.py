@@ -42,7 +42,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: python bench/soak.py
     sys.path.insert(0, str(REPO))
 
-from bench.threadcpu import python_thread_names  # noqa: E402
+from bench.threadcpu import python_thread_names, thread_cpu  # noqa: E402
 from grasp_client.loadtest import LoadConfig, run_load  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb  # noqa: E402
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc  # noqa: E402
@@ -74,14 +74,12 @@ class Server(ServeProcess):
 
     def sample(self) -> dict[str, float]:
         """RSS, fds, and threads: the server's own, and gRPC's C-core pool (``event_engine``) apart."""
-        grpc_pool = 0
-        for t in self.ps.threads():
-            with contextlib.suppress(psutil.Error):
-                grpc_pool += psutil.Process(t.id).name() == GRPC_POOL_THREAD
+        threads = thread_cpu(self.pid)
+        grpc_pool = sum(comm == GRPC_POOL_THREAD for comm, _ in threads.values())
         return {
             "rss_mib": self.ps.memory_info().rss / 2**20,
             "fds": self.ps.num_fds(),
-            "threads": self.ps.num_threads() - grpc_pool,
+            "threads": len(threads) - grpc_pool,
             "grpc_pool_threads": grpc_pool,
         }
 
@@ -94,13 +92,10 @@ class Server(ServeProcess):
                 with contextlib.suppress(OSError):
                     fds[os.readlink(f"/proc/{self.pid}/fd/{fd}").split(":[")[0]] += 1
         names = python_thread_names(self.pid)
-        threads: Counter[str] = Counter()
-        for t in self.ps.threads():
-            if t.id in names:
-                threads[names[t.id].rstrip("0123456789")] += 1
-            else:
-                with contextlib.suppress(psutil.Error):
-                    threads["native " + psutil.Process(t.id).name()] += 1
+        threads = Counter(
+            names[tid].rstrip("0123456789") if tid in names else f"native {comm}"
+            for tid, (comm, _) in thread_cpu(self.pid).items()
+        )
         return {"fds": dict(fds), "threads": dict(threads)}
 
     def stop(self, timeout: float = 60.0) -> int:

@@ -37,6 +37,8 @@ ROLES: tuple[tuple[str, tuple[str, ...]], ...] = (
 NATIVE_MODEL = "model: onnxruntime workers"
 GRPC_CORE = "grpc core"
 OTHER = "other python"
+#: The roles whose CPU is the model's.
+MODEL_ROLES = ("model: inference threads", NATIVE_MODEL)
 
 _DUMP_LINE = re.compile(r'^Thread (\d+) \([^)]*\): "(.*)"$', re.M)
 
