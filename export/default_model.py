@@ -1,7 +1,21 @@
 """``make default-model``: rebuild the bundled model ``service/models/default.onnx`` (+ ``default.json``) from scratch.
 
-The recipe (docs/training.md, "The bundled recipe"), every stage a ``grasp-train`` / ``grasp-cv`` run of its own, each
-resumable (a stage whose output is complete is skipped; a stage cut short resumes from its checkpoint):
+Two recipes (docs/training.md, "The bundled recipe"), every stage a ``grasp-train`` / ``grasp-cv`` run of its own,
+each resumable (a stage whose output is complete is skipped; a stage cut short resumes from its checkpoint).
+
+``--recipe mixed`` (the default, the bundled model's): one training, from ImageNet weights, on the RGB-D images
+of ``cornell/`` and ``jacquard/`` with ``--mix-fraction`` of every batch drawn from ``cornell-crops`` (RGB only),
+so the crop scenes stay in training throughout, and a dense class map over the 15 categories:
+
+1. ``cv`` (with ``--cv``): the same training once per fold of the joint cross-validation
+   (``grasp-cv --protocol joint``): object-wise folds over ``cornell-crops`` (blocks of object ids),
+   ``cornell/`` and ``jacquard/`` at once, each fold's model tested on all three (RGB-D sets with and
+   without depth), with 95 % intervals over objects. Written to ``WORK/cv-joint/cv.json``; ``--int8-cv``
+   then scores int8 against fp32 on the same folds.
+2. ``final``: that training on every image.
+3. ``export``: as below.
+
+``--recipe staged`` (the bundles up to 2026-12-21):
 
 1. ``pretrain``: the dense head on an ImageNet EfficientNet-Lite0, fine-tuned end to end (the stem and
    first ``--freeze-blocks`` blocks frozen) on ``cornell-crops`` alone: RGB only, data that no fold
@@ -53,6 +67,7 @@ DEFAULT_DATA = Path("..") / "shared" / "data"  # relative to the repository: car
 PRECISIONS = ("fp32", "int8")
 PRECISION_CHOICES = ("auto", *PRECISIONS)
 STAGES = ("pretrain", "warmup", "cv", "final", "export")
+RECIPES = ("mixed", "staged")
 CV_RUNS = ("cornell-object", "jacquard-object", "cornell-image")
 #: the training flags of the recipe this command takes (their defaults, grasp-train's, are the recipe's);
 #: ``--precision`` is the training's as ``--train-precision`` (``--precision`` picks the bundled model's)
@@ -199,6 +214,8 @@ def build(a: argparse.Namespace, run: Runners | None = None) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     _, _, crops = _sources(a)
     common = recipe_args(a) + (["--no-progress"] if a.no_progress else [])
+    if a.recipe == "mixed":
+        return _build_mixed(a, work, common, run, t0)
 
     _progress("stage 1: pretrain on cornell-crops (RGB only)")
     pre = run.train(
@@ -223,21 +240,85 @@ def build(a: argparse.Namespace, run: Runners | None = None) -> dict[str, Any]:
     return _export(a, work, final, cv_reports, t0)
 
 
-def _export(a: argparse.Namespace, work: Path, final: Path, cv_reports: dict[str, Any], t0: float) -> dict[str, Any]:
+def mixed_args(a: argparse.Namespace) -> list[str]:
+    """The mixed recipe's options beside :func:`recipe_args`: views, depth dropout, the crops' share of a batch."""
+    return [
+        "--views", str(a.views), "--depth-dropout", str(a.depth_dropout), "--depth-cutout", str(a.depth_cutout),
+    ]  # fmt: skip
+
+
+def _build_mixed(a: argparse.Namespace, work: Path, common: list[str], run: Runners, t0: float) -> dict[str, Any]:
+    """``--recipe mixed``: the joint cross-validation (``--cv``), the final training, the export."""
+    cornell, jacquard, crops = _sources(a)
+    if a.until in ("pretrain", "warmup"):
+        raise SystemExit(f"--until {a.until}: the mixed recipe has no such stage (its stages: cv, final, export)")
+    cv_reports: dict[str, Any] = {}
+    cv_dir = work / "cv-joint"
+    if a.cv:
+        _progress(f"stage 1: joint cross-validation (crops, Cornell, Jacquard; object-wise) -> {cv_dir}")
+        cv_reports["joint"] = run.cv(
+            [
+                "--protocol", "joint", "--mode", "finetune", "--models", "dense+cls",
+                "--data", crops, cornell, jacquard, "--folds", str(a.cornell_folds),
+                "--joint-mix", str(a.mix_fraction), "--epochs", str(a.mixed_epochs),
+                *[x for x in common if x not in ("--head", "dense")], *mixed_args(a), "--out", str(cv_dir),
+            ]
+        )  # fmt: skip
+    elif (cv_dir / "cv.json").is_file():
+        cv_reports["joint"] = json.loads((cv_dir / "cv.json").read_text())
+    if a.int8_cv:
+        if not (cv_dir / "cv.json").is_file():
+            raise SystemExit("--int8-cv needs the joint cross-validation: add --cv")
+        _progress(f"stage 1: int8 against fp32 on the joint folds -> {cv_dir / 'int8_cv.json'}")
+        rep = int8_cv.run(cv_dir, command="make default-model --int8-cv")
+        (cv_dir / "int8_cv.json").write_text(json.dumps(rep, indent=2) + "\n")
+    if a.until == "cv":
+        return {"cv": {k: _cv_summary(r) for k, r in cv_reports.items()}}
+    _progress("stage 2: the mixed training on every image")
+    final = run.train(
+        work / "final",
+        [
+            "--data", cornell, jacquard, "--mix", crops, "--mix-fraction", str(a.mix_fraction),
+            "--val-fraction", "0", "--validate", "last", "--classify", *common, *mixed_args(a),
+        ],
+        a.mixed_epochs,
+    )  # fmt: skip
+    if a.until == "final":
+        return {"final": str(final)}
+    return _export(a, work, final, cv_reports, t0, cv_dir / "int8_cv.json")
+
+
+def _export(
+    a: argparse.Namespace,
+    work: Path,
+    final: Path,
+    cv_reports: dict[str, Any],
+    t0: float,
+    int8_cv_path: Path | None = None,
+) -> dict[str, Any]:
     """Stage 4: fp32 and int8 ONNX exports of ``final``; the chosen one (``--precision``) bundled with its card."""
     cornell, jacquard, _ = _sources(a)
     data = Path(a.data)
-    int8_cv_path = work / "cv-cornell-object" / "int8_cv.json"
+    int8_cv_path = int8_cv_path or work / "cv-cornell-object" / "int8_cv.json"
     _progress("stage 4: export")
     cross_validation = {name: _cv_summary(r) for name, r in cv_reports.items()} or None
     version = a.version or dt.date.today().isoformat().replace("-", ".")
     desc = (
-        "Dense (pixel-wise) grasp maps from a light decoder over a fine-tuned ImageNet EfficientNet-Lite0 "
-        f"({a.layout.upper()} input, depth as {'height above the table' if a.depth_mode == 'table' else 'range'}); "
-        "depth optional: pretrained on RGB-only Cornell views"
-        + (", warmed up on synthetic RGB-D scenes" if a.warmup_synthetic else "")
-        + ", fine-tuned on Cornell and Jacquard RGB-D with depth dropout."
+        "Dense (pixel-wise) grasp maps and a category map from a light decoder over a fine-tuned ImageNet "
+        f"EfficientNet-Lite0 ({a.layout.upper()} input, depth as "
+        f"{'height above the table' if a.depth_mode == 'table' else 'range'}); depth optional: "
     )
+    if a.recipe == "mixed":
+        desc += (
+            f"trained on Cornell and Jacquard RGB-D with depth dropout, {a.mix_fraction:.0%} of every batch "
+            "RGB-only Cornell crop views (15 categories from 209 objects)."
+        )
+    else:
+        desc += (
+            "pretrained on RGB-only Cornell views"
+            + (", warmed up on synthetic RGB-D scenes" if a.warmup_synthetic else "")
+            + ", fine-tuned on Cornell and Jacquard RGB-D with depth dropout."
+        )
     candidates: dict[str, Path] = {}
     spec = None  # the fp32 export's (the first): int8 calibrates through the same preprocessing
     for precision in PRECISIONS:
@@ -308,10 +389,24 @@ def choose_precision(int8_report: dict[str, Any] | None, int8_exported: bool) ->
     return "fp32"
 
 
+JOINT_KEYS = (
+    "images", "objects", "grasp_accuracy", "grasp_accuracy_ci95", "fold_accuracies", "class_accuracy",
+    "class_accuracy_ci95", "pooled_class_accuracy", "pooled_class_accuracy_ci95", "majority_class_accuracy",
+)  # fmt: skip
+
+
 def _cv_summary(report: dict[str, Any]) -> dict[str, Any]:
-    """The card's view of a ``grasp-cv`` report: per split, mean and per-fold accuracy, with and without depth."""
-    res = next(iter(report["results"].values()))
+    """The card's view of a ``grasp-cv`` report: per split, mean and per-fold accuracy, with and without depth
+    (a joint report: per test set and condition, with the 95 % intervals over objects)."""
     out: dict[str, Any] = {"command": report.get("command"), "wall_seconds": report.get("wall_seconds")}
+    if report.get("protocol") == "joint":
+        out.update(protocol="joint", model=report.get("model"), variants=report.get("variants"))
+        for name, res in report["results"].items():
+            out[name] = {"split": res["split"]} | {
+                cond: {k: res[cond][k] for k in JOINT_KEYS if k in res[cond]} for cond in ("rgbd", "rgb") if cond in res
+            }
+        return out
+    res = next(iter(report["results"].values()))
     for split in ("image", "object"):
         if split in res:
             r = res[split]
@@ -338,6 +433,14 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--cornell-folds", type=int, default=5)
     p.add_argument("--jacquard-folds", type=int, default=7, help="Jacquard's 7 sample objects: one fold each")
     p.add_argument("--until", default="export", choices=STAGES, help="stop after this stage")
+    p.add_argument(
+        "--recipe",
+        default="mixed",
+        choices=RECIPES,
+        help="mixed: one training with crops in every batch (the bundled model); staged: pretrain, warm-up, fine-tune",
+    )
+    p.add_argument("--mix-fraction", type=float, default=0.75, help="mixed: share of every batch from cornell-crops")
+    p.add_argument("--mixed-epochs", type=int, default=6, help="mixed: epochs (passes over the RGB-D views)")
     p.add_argument(
         "--precision",
         default="auto",

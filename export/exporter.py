@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import re
 import shutil
 import sys
 import tempfile
@@ -108,9 +109,9 @@ def checkpoint_datasets(ckpt: dict[str, Any]) -> list[str]:
 
 
 def _path_of_spec(spec: str) -> Path:
-    # "cornell:../shared/data/cornell" or a bare path.
+    # "cornell:../shared/data/cornell", "crops[560]:PATH" or a bare path.
     head, sep, tail = spec.partition(":")
-    if sep and head.isalpha() and not Path(spec).exists():
+    if sep and re.fullmatch(r"[a-z]+(\[\d+\])?", head) and not Path(spec).exists():
         return Path(tail)
     return Path(spec)
 

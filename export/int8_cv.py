@@ -35,7 +35,7 @@ from service.card import card_path_for, save_card
 from service.preprocess import PreprocessSpec, preprocess
 from service.runtime import OnnxRuntime
 from service.settings import Settings
-from training.data.records import DatasetError, GraspRecord
+from training.data.records import RGB_ONLY_SOURCES, DatasetError, GraspRecord
 from training.data.sources import parse_sources
 from training.models import sha256_of
 
@@ -74,20 +74,17 @@ def fold_records(
     return [r for r in data if r.image_id not in test_ids] + extra, test
 
 
-def run_fold(
-    ckpt: Path,
-    train: list[GraspRecord],
-    test: list[GraspRecord],
-    out: Path,
-    calib_images: int,
-    method: str,
-    parity_data: str,
-) -> dict[str, Any]:
+def export_pair(
+    ckpt: Path, train: list[GraspRecord], out: Path, calib_images: int, method: str, parity_data: str
+) -> tuple[Path, Path, bool, dict[str, Any]]:
+    """A fold's checkpoint as fp32 and int8 ONNX (int8 calibrated on ``train``'s RGB-D images):
+    ``(fp32, int8, depth optional, {calibration_images, quantize_seconds})``."""
     out.mkdir(parents=True, exist_ok=True)
     fp32 = out / "fp32.onnx"
     # Parity (ONNX against torch, the export's own check) only compares outputs: any real image will do.
     card = export_checkpoint(ckpt, fp32, parity_data=parity_data, parity_images=16, log=lambda m: None)
-    x = calibration_inputs(train, card.spec(), calib_images)
+    # RGB-only views (crops) have no depth to calibrate with; every RGB-D image is calibrated without it too.
+    x = calibration_inputs([r for r in train if r.source not in RGB_ONLY_SOURCES], card.spec(), calib_images)
     int8 = out / "int8.onnx"
     t0 = time.perf_counter()
     quantize_int8(fp32, int8, x, input_name=card.onnx.input, method=method)
@@ -96,8 +93,14 @@ def run_fold(
         update={"file": int8.name, "sha256": sha256_of(int8), "precision": "int8"}
     )
     save_card(int8_card, card_path_for(int8))
-    result: dict[str, Any] = {"calibration_images": len(x), "quantize_seconds": round(time.perf_counter() - t0, 1)}
-    depths = (True, False) if card.depth == "optional" else (True,)
+    info = {"calibration_images": len(x), "quantize_seconds": round(time.perf_counter() - t0, 1)}
+    return fp32, int8, card.depth == "optional", info
+
+
+def score_pair(fp32: Path, int8: Path, test: list[GraspRecord], depths: tuple[bool, ...]) -> dict[str, Any]:
+    """Both files on ``test`` through the service's pipeline, each ``use_depth`` of ``depths``: keys
+    ``fp32``, ``int8`` (with depth) and ``*_no_depth``."""
+    result: dict[str, Any] = {}
     for precision, path in (("fp32", fp32), ("int8", int8)):
         runtime = OnnxRuntime(path, Settings(intra_op_threads=2))
         for use_depth in depths:
@@ -109,6 +112,60 @@ def run_fold(
                 "correct_per_image": [bool(r["correct"]) for r in ev["per_image"]],
             }
     return result
+
+
+def run_fold(
+    ckpt: Path,
+    train: list[GraspRecord],
+    test: list[GraspRecord],
+    out: Path,
+    calib_images: int,
+    method: str,
+    parity_data: str,
+) -> dict[str, Any]:
+    fp32, int8, optional, info = export_pair(ckpt, train, out, calib_images, method, parity_data)
+    return {**info, **score_pair(fp32, int8, test, (True, False) if optional else (True,))}
+
+
+def run_joint(cv_dir: Path, report: dict[str, Any], calib_images: int, method: str) -> dict[str, Any]:
+    """A joint report's folds (:mod:`training.joint_cv`): each fold's model once as fp32 and int8, scored on
+    every test set's fold (RGB-only sets without depth). ``object``: the RGB-D set's totals, with
+    ``int8_within_bound`` over every set and condition; ``sets``: each set's totals."""
+    from training.data.sources import parse_source
+
+    specs = {spec.partition(":")[0] or spec: spec for spec in report["config"]["data"]}
+    records = {name: parse_source(spec) for name, spec in specs.items()}
+    extra = parse_sources(report["config"].get("extra") or [])
+    kind = report["model"].replace("/", "_")
+    per_set: dict[str, list[dict[str, Any]]] = {name: [] for name in records}
+    # The parity check's images: an RGB-D set's (the export compares torch and ONNX on them).
+    parity = next(
+        (specs[n] for n, rs in records.items() if rs[0].source not in RGB_ONLY_SOURCES), specs[next(iter(specs))]
+    )
+    folds = report["config"]["folds"]
+    for f in range(folds):
+        ckpt = cv_dir / kind / "joint" / f"fold{f}" / "last.pt"
+        if not ckpt.is_file():
+            raise SystemExit(f"{ckpt}: missing; re-run the cross-validation that wrote {cv_dir / 'cv.json'}")
+        tests: dict[str, list[GraspRecord]] = {}
+        for name, res in report["results"].items():
+            cond = "rgbd" if "rgbd" in res else "rgb"
+            tests[name] = fold_records(records[name], [], res[cond]["folds"][f])[1]
+        test_ids = {r.image_id for t in tests.values() for r in t}
+        train = [r for recs in records.values() for r in recs if r.image_id not in test_ids] + extra
+        _progress(f"joint fold {f}: {len(train)} calibration candidates")
+        fp32, int8, optional, info = export_pair(ckpt, train, ckpt.parent / "onnx", calib_images, method, parity)
+        for name, test in tests.items():
+            rgb_only = all(r.source in RGB_ONLY_SOURCES for r in test)
+            depths = (False,) if rgb_only else ((True, False) if optional else (True,))
+            r = score_pair(fp32, int8, test, depths)
+            _progress(f"joint fold {f} {name}: " + ", ".join(f"{k} {v['correct']}/{v['images']}" for k, v in r.items()))
+            per_set[name].append({"fold": f, "test_ids": [t.image_id for t in test], **info, **r})
+    sets = {name: {"folds": fs, **summarize(fs)} for name, fs in per_set.items()}
+    rgbd = next((n for n in sets if "fp32" in sets[n]), next(iter(sets)))
+    overall = {k: v for k, v in sets[rgbd].items() if k != "folds"}
+    overall["int8_within_bound"] = all(s["int8_within_bound"] for s in sets.values())
+    return {"object": overall, "sets": sets}
 
 
 def summarize(folds: list[dict[str, Any]]) -> dict[str, Any]:
@@ -133,10 +190,20 @@ def run(cv_dir: Path, calib_images: int = 128, method: str = "minmax", command: 
     report = json.loads((cv_dir / "cv.json").read_text())
     if report["config"].get("mode") != "finetune":
         raise SystemExit(f"{cv_dir}: a --mode finetune run is needed (its folds keep their checkpoints)")
+    t0 = time.perf_counter()
+    head = {
+        "command": command,
+        "cv": str(cv_dir),
+        "cv_command": report.get("command"),
+        "calibration": {"images_per_fold": calib_images, "method": method, "with_and_without_depth": True},
+        "max_loss": INT8_MAX_LOSS,
+    }
+    if report.get("protocol") == "joint":
+        body = run_joint(cv_dir, report, calib_images, method)
+        return {**head, "model": report["model"], "wall_seconds": round(time.perf_counter() - t0, 1), **body}
     (kind_name, result), *rest = report["results"].items()
     if rest:
         raise SystemExit(f"{cv_dir}: one model kind per run, this one has {len(rest) + 1}")
-    t0 = time.perf_counter()
     data, extra = run_records(report)
     splits: dict[str, Any] = {}
     for split in ("object", "image"):
@@ -162,16 +229,7 @@ def run(cv_dir: Path, calib_images: int = 128, method: str = "minmax", command: 
             )
             folds.append({"fold": f, "test_ids": fold["test_ids"], **r})
         splits[split] = {"folds": folds, **summarize(folds)}
-    return {
-        "command": command,
-        "cv": str(cv_dir),
-        "cv_command": report.get("command"),
-        "model": kind_name,
-        "calibration": {"images_per_fold": calib_images, "method": method, "with_and_without_depth": True},
-        "max_loss": INT8_MAX_LOSS,
-        "wall_seconds": round(time.perf_counter() - t0, 1),
-        **splits,
-    }
+    return {**head, "model": kind_name, "wall_seconds": round(time.perf_counter() - t0, 1), **splits}
 
 
 def get_args_parser() -> argparse.ArgumentParser:

@@ -177,6 +177,12 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--variants", type=int, default=1, help="joint: how many variants this recipe was chosen from")
     p.add_argument("--note", default="", help="joint: one sentence saying what the run is (the report's note)")
     p.add_argument("--crops-views", type=int, default=2, help="joint, cached: augmented views per crops image")
+    p.add_argument(
+        "--joint-mix",
+        type=float,
+        default=0.0,
+        help="joint, finetune: share of every batch from the RGB-only --data sets' training folds (0: pooled)",
+    )
     add_train_args(
         p,
         skip=CV_SKIPS,

@@ -11,6 +11,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader
 
+from training.config import TrainConfig
 from training.cv_config import CVConfig
 from training.data.records import GraspRecord
 from training.evaluation import evaluate
@@ -35,17 +36,25 @@ def fit_fold(
     train_records: Sequence[GraspRecord],
     test_records: Sequence[GraspRecord],
     categories: Sequence[str],
+    mix_records: Sequence[GraspRecord] = (),
+    tcfg: TrainConfig | None = None,
 ) -> None:
     """One fold's fine-tuning into ``out/last.pt``: one run, or with ``cfg.soup > 1`` that many runs (seeds
-    ``seed + i``, each in ``out/seedI``, each resumable) and the average of their weights."""
+    ``seed + i``, each in ``out/seedI``, each resumable) and the average of their weights. ``mix_records``
+    and ``tcfg`` (default ``cfg.train``): as :func:`training.loop.fit`'s, every member's."""
+    base = tcfg or cfg.train
+
+    def run_config(path: Path) -> TrainConfig:
+        return dataclasses.replace(base, out=str(path), plot=False, validate="last")
+
     if cfg.soup <= 1:
-        fit(mcfg, cfg.train_config(out), train_records, test_records, categories)
+        fit(mcfg, run_config(out), train_records, test_records, categories, mix_records=mix_records)
         return
 
     def member(path: Path, i: int) -> Path:
-        if completed_epochs(path / "last.pt") < cfg.train.epochs:
-            tcfg = dataclasses.replace(cfg.train_config(path), seed=cfg.train.seed + i, init_seed=cfg.train.seed)
-            fit(mcfg, tcfg, train_records, test_records, categories)
+        if completed_epochs(path / "last.pt") < base.epochs:
+            member_cfg = dataclasses.replace(run_config(path), seed=base.seed + i, init_seed=base.seed)
+            fit(mcfg, member_cfg, train_records, test_records, categories, mix_records=mix_records)
         return path / "last.pt"
 
     train_soup(out, cfg.soup, member)

@@ -14,7 +14,11 @@ most common category" baseline. Labels are positions in :data:`training.data.cat
 
 Modes as in :mod:`training.cv`: ``cached`` freezes the pretrained encoder and trains only the head on
 cached features (the dense head included, through :mod:`training.pyramid_cache`); ``finetune`` trains
-every fold with :func:`training.loop.fit`.
+every fold with :func:`training.loop.fit`. With ``--joint-mix F`` (finetune) the RGB-only sets' training
+folds are not pooled with the rest: every batch draws the fraction ``F`` of its views from them
+(:mod:`training.mixing`, the recipe of the bundled model), and an epoch is one pass over the RGB-D side.
+A dense model's category is read two ways (:mod:`training.evaluation`): at the top grasp's centre
+(``class_accuracy``) and pooled over the grasp region (``pooled_class_accuracy``).
 """
 
 from __future__ import annotations
@@ -60,8 +64,11 @@ class JointConfig:
     variants: int = 1  # how many variants the reported recipe was chosen from
     note: str = ""
     crops_views: int = 2  # cached mode: augmented views per RGB-only (crops) training image
+    mix_fraction: float = 0.0  # finetune: share of every batch from the RGB-only sets (0: pooled with the rest)
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.mix_fraction < 1.0:
+            raise ValueError(f"--joint-mix is a fraction of a batch in [0, 1), got {self.mix_fraction}")
         if self.variants < 1:
             raise ValueError(f"variants counts the recipes tried: at least 1, got {self.variants}")
         if len(self.cv.kinds) != 1:
@@ -104,7 +111,13 @@ def make_test_sets(cfg: CVConfig, specs: Sequence[str]) -> list[TestSet]:
 def _fold_entry(
     f: int, n_train: int, ev: dict[str, Any], recs: Sequence[GraspRecord], train_labels: list[str | None]
 ) -> dict[str, Any]:
-    entry = fold_result(f, n_train, ev, 0.0, [r.image_id for r in recs], [object_key(r) for r in recs])
+    objects = [object_key(r) for r in recs]
+    entry = fold_result(f, n_train, ev, 0.0, [r.image_id for r in recs], objects)
+    pooled = list(ev.get("pooled_class_correct", []))
+    if any(p is not None for p in pooled):
+        entry["pooled_class_correct_per_image"] = pooled
+        s = score(pooled, objects)
+        entry["pooled_class_accuracy"], entry["pooled_class_accuracy_ci95"] = s["mean"], s["ci95"]
     base = majority_baseline(train_labels, [r.category for r in recs])
     entry["majority_correct_per_image"] = base
     s = score(base, entry["test_objects"])
@@ -118,6 +131,9 @@ def summarize_joint(folds: list[dict[str, Any]]) -> dict[str, Any]:
     objs = [o for f in folds for o in f["test_objects"]]
     s = score([c for f in folds for c in f["majority_correct_per_image"]], objs)
     out["majority_class_accuracy"], out["majority_class_accuracy_ci95"] = s["mean"], s["ci95"]
+    if all("pooled_class_correct_per_image" in f for f in folds):
+        s = score([c for f in folds for c in f["pooled_class_correct_per_image"]], objs)
+        out["pooled_class_accuracy"], out["pooled_class_accuracy_ci95"] = s["mean"], s["ci95"]
     out["class_fold_accuracies"] = [f["class_accuracy"] for f in folds]
     out["objects"] = len(set(objs))
     return out
@@ -203,13 +219,21 @@ def run_finetune_joint(
     categories = list(CATEGORIES) if kind.classify else []
     mcfg = cfg.model_config(kind, len(CATEGORIES))
     per: dict[tuple[str, str], list[dict[str, Any]]] = {(s.name, c): [] for s in sets for c in s.conditions}
+    mixing = jcfg.mix_fraction > 0
+    mixed = [s for s in sets if mixing and s.rgb_only]
+    if mixing and (not mixed or len(mixed) == len(sets)):
+        raise SystemExit("--joint-mix needs an RGB-only --data set (crops) and an RGB-D one (cornell) to mix")
+    tcfg = cfg.train
+    if mixing:
+        tcfg = dataclasses.replace(tcfg, mix=[s.name for s in mixed], mix_fraction=jcfg.mix_fraction)
     for f in range(cfg.folds):
         out = Path(cfg.out) / kind.name.replace("/", "_") / "joint" / f"fold{f}"
-        train_records = [s.records[i] for s in sets for i in s.folds[f][0]] + list(extra)
+        train_records = [s.records[i] for s in sets if s not in mixed for i in s.folds[f][0]] + list(extra)
+        mix_records = [s.records[i] for s in mixed for i in s.folds[f][0]]
         # Validation reads the RGB-D set's fold (never used to choose anything: validate="last").
         val = next(([s.records[i] for i in s.folds[f][1]] for s in sets if not s.rgb_only), [])
         if completed_epochs(out / "last.pt") < cfg.train.epochs:
-            fit_fold(cfg, mcfg, out, train_records, val, categories)
+            fit_fold(cfg, mcfg, out, train_records, val, categories, mix_records, tcfg)
         model, _ = load_checkpoint(out / "last.pt")
         labels = _train_labels(sets, f, extra)
         for s in sets:
@@ -217,7 +241,7 @@ def run_finetune_joint(
             samples = load_samples(recs)
             for cond in s.conditions:
                 ev = evaluate_fold(model, samples, mcfg, categories, depth=cond == "rgbd")
-                per[s.name, cond].append(_fold_entry(f, len(train_records), ev, recs, labels))
+                per[s.name, cond].append(_fold_entry(f, len(train_records) + len(mix_records), ev, recs, labels))
                 print(f"fold {f} {s.name} {cond}: grasp {ev['grasp_accuracy']:.3f}", file=sys.stderr)
     return {"per": per}
 
@@ -258,6 +282,7 @@ def run_joint(jcfg: JointConfig, command: str = "") -> dict[str, Any]:
         "commit": commit,
         "protocol": "joint",
         "variants": jcfg.variants,
+        "mix_fraction": jcfg.mix_fraction,
         "model": kind.name,
         "mode": cfg.mode,
         "categories": list(CATEGORIES),
@@ -284,8 +309,9 @@ def joint_table(report: dict[str, Any]) -> str:
         f"{report['model']} ({report['mode']}), chosen from {report['variants']} variant(s); "
         "95 % intervals: bootstrap over objects",
         "",
-        "| Test set | Split | Images | Objects | Grasp accuracy | Category accuracy | Most common category |",
-        "|---|---|---|---|---|---|---|",
+        "| Test set | Split | Images | Objects | Grasp accuracy | Category (top grasp) | Category (pooled)"
+        " | Most common category |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, res in report["results"].items():
         for cond, title in CONDITION_TITLES.items():
@@ -296,6 +322,7 @@ def joint_table(report: dict[str, Any]) -> str:
                 f"| {name} ({title}) | {res['split']} | {r['images']} | {r['objects']}"
                 f" | {format_ci(r['grasp_accuracy'], r.get('grasp_accuracy_ci95'))}"
                 f" | {format_ci(r['class_accuracy'], r.get('class_accuracy_ci95'))}"
+                f" | {format_ci(r.get('pooled_class_accuracy'), r.get('pooled_class_accuracy_ci95'))}"
                 f" | {format_ci(r['majority_class_accuracy'], r.get('majority_class_accuracy_ci95'))} |"
             )
     return "\n".join(lines) + "\n"
@@ -303,7 +330,9 @@ def joint_table(report: dict[str, Any]) -> str:
 
 def main(cfg: CVConfig, args: argparse.Namespace, command: str) -> dict[str, Any]:
     """``grasp-cv --protocol joint`` (``cfg`` from the shared CV options, the rest from ``args``)."""
-    jcfg = JointConfig(cv=cfg, variants=args.variants, note=args.note, crops_views=args.crops_views)
+    jcfg = JointConfig(
+        cv=cfg, variants=args.variants, note=args.note, crops_views=args.crops_views, mix_fraction=args.joint_mix
+    )
     report = run_joint(jcfg, command)
     print(joint_table(report), end="")
     print(f"wall time {report['wall_seconds']:.0f} s; written to {Path(cfg.out) / 'cv.json'}")

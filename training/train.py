@@ -14,10 +14,11 @@ from typing import Any
 
 from training.args import add_train_args, check_backbone_options, model_config_from_args, train_config_from_args
 from training.config import TrainConfig
+from training.data.categories import head_categories
 from training.distributed import World, main_first, process_group
 from training.loop import NonFiniteLossError, fit
 from training.models import ModelConfig, read_checkpoint
-from training.views import categories_of, split_records
+from training.views import split_records
 
 
 def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace, world: World, command: str | None = None) -> d
         model_cfg = ModelConfig.from_dict(resume["config"], pretrained=False)
         categories = list(resume.get("categories", []))
     else:
-        categories = categories_of([*train_records, *mix_records]) if args.classify else []
+        categories = head_categories(r.category for r in [*train_records, *mix_records]) if args.classify else []
         if args.classify and not categories:
             raise SystemExit(
                 "--classify needs categories, but no training image has one (Cornell objects.csv has them)"

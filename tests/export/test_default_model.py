@@ -64,3 +64,36 @@ def test_the_recipe_options_are_grasp_trains_defaults() -> None:
 
     argv = recipe_args(recipe_parser().parse_args([]))
     assert train_parser().parse_args(["--data", "x", *argv]) == train_parser().parse_args(["--data", "x"])
+
+
+def test_the_mixed_recipe_cross_validates_and_trains_the_same_run(tmp_path: Path) -> None:
+    # --recipe mixed (the default): the joint CV's folds and the final model are one training recipe, so the
+    # CV measures what is bundled; both command lines parse as grasp-cv and grasp-train runs.
+    import shlex
+
+    from export.default_model import Runners, build
+    from export.default_model import get_args_parser as recipe_parser
+    from training.cv import get_args_parser as cv_parser
+    from training.train import get_args_parser as train_parser
+
+    calls: dict[str, list[str]] = {}
+
+    def train(out: Path, argv: list[str], epochs: int) -> Path:
+        calls["train"] = [*argv, "--epochs", str(epochs), "--out", str(out)]
+        return out / "last.pt"
+
+    def cv(argv: list[str]) -> dict[str, Any]:
+        calls["cv"] = argv
+        return {"results": {}}
+
+    a = recipe_parser().parse_args(["--work", str(tmp_path), "--data", "DATA", "--cv", "--until", "final"])
+    build(a, Runners(train=train, cv=cv))
+    c = cv_parser().parse_args(calls["cv"])
+    t = train_parser().parse_args(calls["train"])
+    assert c.protocol == "joint" and c.mode == "finetune" and c.models == ["dense+cls"], shlex.join(calls["cv"])
+    assert c.data == ["crops:DATA/cornell-crops", "cornell:DATA/cornell", "jacquard:DATA/jacquard"]
+    assert t.data == ["cornell:DATA/cornell", "jacquard:DATA/jacquard"] and t.mix == ["crops:DATA/cornell-crops"]
+    assert t.classify and c.joint_mix == t.mix_fraction == 0.75
+    for key in ("epochs", "views", "depth_dropout", "depth_mode", "lr", "batch_size", "freeze_blocks", "backbone"):
+        assert getattr(c, key) == getattr(t, key), key
+    assert not t.init and not c.init  # from ImageNet weights, as every fold: no fold's test objects were seen first

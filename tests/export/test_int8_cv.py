@@ -91,3 +91,23 @@ def test_auto_precision_bundles_int8_only_within_a_point() -> None:
     assert choose_precision(report(0.0, 0.015), int8_exported=True) == "fp32"
     assert choose_precision(report(-0.02, 0.0), int8_exported=False) == "fp32"  # the int8 export failed its check
     assert choose_precision(None, int8_exported=True) == "fp32"  # never cross-validated
+
+
+def test_int8_cv_of_a_joint_run_scores_each_set_on_its_own_folds(
+    cornell_root: Path, crops_root: Path, tmp_path: Path
+) -> None:
+    # The joint protocol (make default-model's mixed recipe): one model per fold, tested on every set's fold.
+    run = tmp_path / "joint"
+    argv = ["--protocol", "joint", "--data", f"crops[10]:{crops_root}", f"cornell[10]:{cornell_root}",
+            "--models", "dense+cls", "--mode", "finetune", "--joint-mix", "0.5", "--folds", "2", "--views", "1",
+            "--epochs", "1", "--batch-size", "4", "--input-size", "64", "--head-channels", "16",
+            "--out", str(run), "--no-progress"]  # fmt: skip
+    cv_main(cv_parser().parse_args(argv))
+    report = int8_main(int8_parser().parse_args(["--cv", str(run), "--calib-images", "4"]))
+    crops, cornell = report["sets"]["crops[10]"], report["sets"]["cornell[10]"]
+    assert set(crops) >= {"fp32_no_depth", "int8_no_depth"} and "fp32" not in crops  # RGB only: no depth to send
+    assert crops["fp32_no_depth"]["images"] == 10 and cornell["fp32"]["images"] == cornell["int8_no_depth"]["images"]
+    assert cornell["fp32"]["images"] == 10
+    losses = [v for s in report["sets"].values() for k, v in s.items() if k.startswith("int8_loss")]
+    assert len(losses) == 3 and report["object"]["int8_within_bound"] == (max(losses) <= INT8_MAX_LOSS)
+    assert report["object"]["fp32"] == cornell["fp32"]  # what make default-model's --precision auto reads

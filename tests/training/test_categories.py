@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from training.data.categories import CATEGORIES, CORNELL_CATEGORIES, category_index
+from training.data.categories import CATEGORIES, CORNELL_CATEGORIES, category_index, head_categories
 from training.data.cornell import find_cornell
 from training.data.crops import crop_categories, find_crops
 from training.data.errors import DatasetError
@@ -64,3 +64,11 @@ def test_an_unlisted_scene_is_its_own_object_without_category(tmp_path: Path) ->
     recs = {r.image_id: r for r in find_crops(tmp_path)}
     assert (recs["pcd0200c1"].object_id, recs["pcd0200c1"].category) == ("100", "kitchenware")
     assert (recs["pcd0201c1"].object_id, recs["pcd0201c1"].category) == ("pcd0201", None)
+
+
+def test_a_class_head_names_all_fifteen_whatever_subset_it_trains_on() -> None:
+    # Cornell's 20 objects span 8 of the 15: the head still has a logit for each of the 15, in one order.
+    assert head_categories(["tool", None, "container", "tool"]) == list(CATEGORIES)
+    assert head_categories([None, None]) == []
+    # A dataset of one's own categories keeps its own (sorted), so its labels stay trainable.
+    assert head_categories(["apple", "pear", None]) == ["apple", "pear"]

@@ -171,6 +171,50 @@ def test_joint_protocol_trains_once_per_fold_and_tests_both_cvs(
     assert report["results"] == saved["results"]
 
 
+def test_joint_mix_draws_the_rgb_only_folds_into_every_batch(
+    cornell_root: Path, crops_root: Path, tmp_path: Path
+) -> None:
+    # --joint-mix: the crops' training folds are the mix source of every fold's fine-tuning (not pooled), the
+    # RGB-D folds the main one; a dense class map is read at the top grasp and pooled over the grasp region.
+    from training.models import read_checkpoint
+
+    out = tmp_path / "mixed"
+    args = get_args_parser().parse_args(
+        ["--protocol", "joint", "--data", f"crops[20]:{crops_root}", f"cornell[10]:{cornell_root}",
+         "--models", "dense+cls", "--mode", "finetune", "--joint-mix", "0.5", "--folds", "2", "--views", "1",
+         "--epochs", "1", "--batch-size", "4", "--input-size", "64", "--head-channels", "16", "--out", str(out),
+         "--no-progress"]
+    )  # fmt: skip
+    report = main(args, command="grasp-cv --protocol joint --joint-mix 0.5 (test)")
+    assert report["mix_fraction"] == 0.5
+    crops, cornell = report["results"]["crops[20]"], report["results"]["cornell[10]"]
+    for k in range(2):
+        data = read_checkpoint(out / "efficientnet_lite0_dense+cls" / "joint" / f"fold{k}" / "last.pt")["data"]
+        assert data["mix_images"] == 20 - crops["rgb"]["folds"][k]["test_images"]
+        assert data["train_images"] == 10 - cornell["rgbd"]["folds"][k]["test_images"]
+    for res in (crops["rgb"], cornell["rgbd"]):
+        lo, hi = res["pooled_class_accuracy_ci95"]
+        assert 0 <= lo <= res["pooled_class_accuracy"] <= hi <= 1
+        pooled = [c for f in res["folds"] for c in f["pooled_class_correct_per_image"]]
+        assert res["pooled_class_accuracy"] == pytest.approx(np.mean(pooled))
+    assert "Category (pooled)" in (out / "cv.md").read_text()
+
+
+def test_pooled_category_weights_the_class_map_by_grasp_quality() -> None:
+    from training.evaluation import pooled_category
+
+    cmap = np.zeros((1, 3, 4, 4), np.float32)
+    cmap[0, 1, :, :2] = 5.0  # category 1 on the left half
+    cmap[0, 2, :, 2:] = 5.0  # category 2 on the right half
+    grasp = np.zeros((1, 5, 4, 4), np.float32)
+    grasp[0, 0, :, 2:] = 0.9  # the grasps are on the right half
+    assert pooled_category({"class_map": cmap, "grasp": grasp}, 0) == 2
+    grasp[0, 0] = 0.0
+    grasp[0, 0, 0, 0] = 1.0
+    assert pooled_category({"class_map": cmap, "grasp": grasp}, 0) == 1
+    assert pooled_category({"grasp": grasp}, 0) is None  # no class map, nothing to pool
+
+
 def test_top_category_reads_the_class_map_at_the_top_grasp_else_the_logits() -> None:
     from training.evaluation import top_category
 

@@ -50,3 +50,13 @@ def check_categories(labels: Iterable[str | None], where: str) -> None:
             category_index(label)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
+
+
+def head_categories(labels: Iterable[str | None]) -> list[str]:
+    """A class head's categories for training images with these labels: all of :data:`CATEGORIES` when every
+    label is one of them (Cornell, ``cornell-crops`` and Jacquard images alike), so the head names the 15
+    whatever subset a run sees; else the sorted labels themselves (a dataset of one's own categories)."""
+    known = {label for label in labels if label}
+    if known <= set(CATEGORIES):
+        return list(CATEGORIES) if known else []
+    return sorted(known)
