@@ -23,7 +23,7 @@ from typing import Any
 
 from export.eval import REPO, resolve_model, trained_images
 from export.scenes_build import KINDS, BuildConfig, build
-from export.scenes_score import RuntimeDetector, in_fold, load_scenes, score, seen_objects
+from export.scenes_score import RuntimeDetector, in_fold, load_scenes, pooled, score_rows, seen_objects
 from service.errors import BadInput
 from service.region import Roi, parse_roi_text
 from service.runtime import ModelLoadError, OnnxRuntime
@@ -90,6 +90,14 @@ def get_args_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--top-k", type=int, default=5, help="grasps per frame that may find an object")
     s.add_argument("--fold", type=int, default=None, help="score only the objects of this object-wise fold")
+    s.add_argument(
+        "--fold-models",
+        nargs="+",
+        default=None,
+        metavar="MODEL.onnx",
+        help="one model per fold (a cross-validation's, fold 0 first): each scores only its own fold's frames, "
+        "the metrics pooled over every fold (instead of --model / --fold)",
+    )
     s.add_argument("--no-depth", action="store_true", help="send every frame as RGB alone")
     s.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     s.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples for the 95 %% intervals")
@@ -115,26 +123,43 @@ def _shown(path: Path) -> str:
 def run_score(args: argparse.Namespace, command: str) -> dict[str, Any]:
     """``grasp-scenes score``: the report (raises BadInput, ModelLoadError or DatasetError)."""
     manifest, frames = load_scenes(args.set)
-    if args.fold is not None and not 0 <= args.fold < int(manifest["folds"]):
-        raise DatasetError(f"--fold must be in 0..{int(manifest['folds']) - 1} (the set's folds), got {args.fold}")
-    frames = in_fold(frames, args.fold)
-    path = resolve_model(args.model)
-    runtime = OnnxRuntime(path, Settings(intra_op_threads=args.threads))
-    card = runtime.card
-    detect = RuntimeDetector(runtime, args.roi, args.top_k, use_depth=not args.no_depth)
-    runtime.warmup((1, 1))
-    body = score(
-        frames,
-        detect,
-        card.categories,
-        card.onnx.class_map_output is not None,
-        args.top_k,
-        progress=not args.no_progress,
-        n_boot=args.bootstrap,
-    )
-    times = detect.times
+    folds = int(manifest["folds"])
+    if args.fold is not None and not 0 <= args.fold < folds:
+        raise DatasetError(f"--fold must be in 0..{folds - 1} (the set's folds), got {args.fold}")
+    fold_models = getattr(args, "fold_models", None)
+    if fold_models is not None and (args.fold is not None or len(fold_models) != folds):
+        raise DatasetError(
+            f"--fold-models takes one model per fold of the set ({folds}), got {len(fold_models)}"
+            + (" (and not with --fold)" if args.fold is not None else "")
+        )
+    # (fold, model) pairs: one model on the frames of --fold (or all), or each fold's model on its own frames.
+    runs = [(args.fold, args.model)] if fold_models is None else list(enumerate(fold_models))
+    rows: list[dict[str, Any]] = []
+    times: list[float] = []
+    seen: int | None = 0
+    cards = []
+    for fold, model in runs:
+        fold_frames = in_fold(frames, fold)
+        if fold_models is not None and not fold_frames:
+            continue  # a set cut short (--limit) may leave a fold without frames: nothing for its model to score
+        path = resolve_model(model)
+        runtime = OnnxRuntime(path, Settings(intra_op_threads=args.threads))
+        card = runtime.card
+        cards.append((card, path))
+        detect = RuntimeDetector(runtime, args.roi, args.top_k, use_depth=not args.no_depth)
+        runtime.warmup((1, 1))
+        rows += score_rows(fold_frames, detect, card.categories, args.top_k, progress=not args.no_progress)
+        times += detect.times
+        s = seen_objects(fold_frames, trained_images(card))
+        seen = None if s is None or seen is None else seen + s
+    if not cards:
+        raise DatasetError("no frame to score (an empty set)")
+    card, path = cards[0]
+    body = pooled(rows, card.onnx.class_map_output is not None, args.bootstrap)
     roi_text = "crop" if args.roi is None else args.roi.text()
     fold_text = "" if args.fold is None else f", fold {args.fold}"
+    if fold_models is not None:
+        fold_text = f", each of {folds} folds by its own model"
     return {
         "command": command,
         "note": args.note
@@ -148,12 +173,13 @@ def run_score(args: argparse.Namespace, command: str) -> dict[str, Any]:
         "kind": manifest["kind"],
         "manifest_command": manifest.get("command", ""),
         "model": {"name": card.name, "version": card.version, "path": _shown(path), "regions": card.regions},
+        **({"fold_models": [_shown(resolve_model(m)) for m in fold_models]} if fold_models is not None else {}),
         "roi": roi_text,
         "top_k": args.top_k,
         "fold": args.fold,
         "folds": manifest["folds"],
         "depth_used": not args.no_depth and any(f.depth is not None for f in frames),
-        "seen_in_training": seen_objects(frames, trained_images(card)),
+        "seen_in_training": seen,
         "ms_per_frame": round(1000 * sum(times) / max(1, len(times)), 2),
         "grasp_accuracy": body["metrics"]["top_grasp_accuracy"]["value"],  # grasp-eval's key, the same metric
         **body,

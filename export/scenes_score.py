@@ -221,10 +221,22 @@ def score(
     n_boot: int = 2000,
 ) -> dict[str, Any]:
     """Detect on every frame and score it; returns ``{"frames", "objects", "metrics", "per_frame"}``."""
+    return pooled(score_rows(frames, detect, labels, top_k, progress), has_grasp_categories, n_boot)
+
+
+def score_rows(
+    frames: Sequence[SceneFrame], detect: Detect, labels: Sequence[str], top_k: int = 5, progress: bool = False
+) -> list[dict[str, Any]]:
+    """:func:`score_frame` of every frame (a :class:`DatasetError` when there is none)."""
     if not frames:
         raise DatasetError("no frame to score (an empty set, or no frame in that fold)")
     label_set = set(labels)
-    rows = [score_frame(f, detect(f), label_set, top_k) for f in tqdm(frames, "grasp-scenes", disable=not progress)]
+    return [score_frame(f, detect(f), label_set, top_k) for f in tqdm(frames, "grasp-scenes", disable=not progress)]
+
+
+def pooled(rows: list[dict[str, Any]], has_grasp_categories: bool, n_boot: int = 2000) -> dict[str, Any]:
+    """:func:`score`'s report over scored frames (rows of :func:`score_frame`, of one model or of several
+    folds' models, each on its own fold's frames)."""
     return {
         "frames": len(rows),
         "objects": sum(len(r["objects"]) for r in rows),

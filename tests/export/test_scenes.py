@@ -190,3 +190,25 @@ def test_score_refuses_roi_full_on_a_crop_only_model(
         cli(["score", str(sets / "offcentre"), "--model", str(crop_only), "--no-progress"])
     assert done.value.code == 1
     assert '"regions": false' in capsys.readouterr().err
+
+
+def test_fold_models_score_every_fold_by_its_own_model(
+    sets: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A cross-validation's fold models: fold k's model sees only fold k's frames; the metrics pool every fold.
+    models = [str(make_region_model(tmp_path / f"fold{k}")) for k in range(5)]
+    out = tmp_path / "offcentre.json"
+    argv = ["score", str(sets / "offcentre"), "--fold-models", *models, "--json", str(out), "--no-progress"]
+    with pytest.raises(SystemExit) as done:
+        cli(argv)
+    assert done.value.code == 0
+    report = json.loads(out.read_text())
+    frames = load_scenes(sets / "offcentre")[1]
+    assert report["frames"] == sum(len(in_fold(frames, k)) for k in range(5)) == len(frames)
+    assert len(report["fold_models"]) == 5 and "each of 5 folds by its own model" in report["note"]
+    lo, hi = report["metrics"]["top_grasp_accuracy"]["ci95"]
+    assert 0.0 <= lo <= report["metrics"]["top_grasp_accuracy"]["value"] <= hi <= 1.0
+    with pytest.raises(SystemExit) as done:
+        cli(["score", str(sets / "offcentre"), "--fold-models", *models[:4], "--no-progress"])
+    assert done.value.code == 1
+    assert "one model per fold of the set (5), got 4" in capsys.readouterr().err
