@@ -183,6 +183,21 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
         default=0.0,
         help="joint, finetune: share of every batch from the RGB-only --data sets' training folds (0: pooled)",
     )
+    p.add_argument(
+        "--joint-pretrain-epochs",
+        type=int,
+        default=0,
+        help="joint, finetune: first pretrain every fold this many epochs on its RGB-only training folds (0: none)",
+    )
+    p.add_argument(
+        "--joint-warmup-synthetic",
+        type=int,
+        default=0,
+        help="joint, finetune, after that pretraining: one epoch of N synthetic RGB-D scenes (0: none)",
+    )
+    p.add_argument(
+        "--joint-warmup-crops", type=int, default=600, help="joint: RGB-only training images beside them in the warm-up"
+    )
     add_train_args(
         p,
         skip=CV_SKIPS,

@@ -17,6 +17,11 @@ cached features (the dense head included, through :mod:`training.pyramid_cache`)
 every fold with :func:`training.loop.fit`. With ``--joint-mix F`` (finetune) the RGB-only sets' training
 folds are not pooled with the rest: every batch draws the fraction ``F`` of its views from them
 (:mod:`training.mixing`, the recipe of the bundled model), and an epoch is one pass over the RGB-D side.
+With ``--joint-pretrain-epochs E`` every fold is trained in stages, as ``make default-model --recipe staged``
+trains the bundled model but on the fold's own training side only: E epochs on its RGB-only folds (one view
+each, with categories), optionally a depth warm-up (``--joint-warmup-synthetic N`` synthetic RGB-D scenes
+beside ``--joint-warmup-crops`` of those RGB-only images, one epoch), then the fine-tuning above from those
+weights (the class map carried over).
 A dense model's category is read two ways (:mod:`training.evaluation`): at the top grasp's centre
 (``class_accuracy``) and pooled over the grasp region (``pooled_class_accuracy``).
 """
@@ -47,6 +52,7 @@ from training.data.splits import kfold
 from training.evaluation import evaluate
 from training.features import FeatureCache, cache_features, feature_batches
 from training.intervals import format_ci, majority_baseline, score
+from training.loop import fit
 from training.models import build_head, build_model, completed_epochs, load_checkpoint
 from training.optim import freeze, set_threads
 from training.pyramid_cache import FlatPyramid, PyramidHead
@@ -65,10 +71,16 @@ class JointConfig:
     note: str = ""
     crops_views: int = 2  # cached mode: augmented views per RGB-only (crops) training image
     mix_fraction: float = 0.0  # finetune: share of every batch from the RGB-only sets (0: pooled with the rest)
+    pretrain_epochs: int = 0  # finetune: per-fold pretraining on the RGB-only training folds first (0: none)
+    warmup_synthetic: int = 0  # ...then a depth warm-up on this many synthetic RGB-D scenes (0: none)
+    warmup_crops: int = 600  # beside this many of the fold's RGB-only training images
+    synthetic_seed: int = 7
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.mix_fraction < 1.0:
             raise ValueError(f"--joint-mix is a fraction of a batch in [0, 1), got {self.mix_fraction}")
+        if self.pretrain_epochs < 0 or self.warmup_synthetic < 0 or self.warmup_crops < 0:
+            raise ValueError("--joint-pretrain-epochs, --joint-warmup-synthetic and --joint-warmup-crops count: >= 0")
         if self.variants < 1:
             raise ValueError(f"variants counts the recipes tried: at least 1, got {self.variants}")
         if len(self.cv.kinds) != 1:
@@ -212,6 +224,35 @@ def train_cached_head(
     return head
 
 
+def pretrain_fold(
+    jcfg: JointConfig,
+    mcfg: Any,
+    out: Path,
+    rgb_train: Sequence[GraspRecord],
+    categories: Sequence[str],
+) -> str:
+    """A fold's stages before its fine-tuning (``--joint-pretrain-epochs``, ``--joint-warmup-synthetic``), each
+    resumable, on that fold's RGB-only training images only; returns the checkpoint the fine-tuning starts from."""
+    from training.data.sources import evenly_spread, parse_source
+
+    base = jcfg.cv.train
+    if not rgb_train:
+        raise SystemExit("--joint-pretrain-epochs needs an RGB-only --data set (crops) to pretrain on")
+    stage = dataclasses.replace(base, plot=False, validate="last", views=1, mix=[], depth_dropout=0.0)
+    pre = out / "pretrain"
+    if completed_epochs(pre / "last.pt") < jcfg.pretrain_epochs:
+        fit(mcfg, dataclasses.replace(stage, out=str(pre), epochs=jcfg.pretrain_epochs), rgb_train, [], categories)
+    init = pre / "last.pt"
+    if jcfg.warmup_synthetic:
+        warm = out / "warmup"
+        if completed_epochs(warm / "last.pt") < 1:
+            synthetic = parse_source(f"synthetic:{jcfg.warmup_synthetic}:{jcfg.synthetic_seed}")
+            records = synthetic + evenly_spread(list(rgb_train), min(jcfg.warmup_crops, len(rgb_train)))
+            fit(mcfg, dataclasses.replace(stage, out=str(warm), epochs=1, init=str(init)), records, [], categories)
+        init = warm / "last.pt"
+    return str(init)
+
+
 def run_finetune_joint(
     jcfg: JointConfig, sets: Sequence[TestSet], extra: Sequence[GraspRecord], kind: ModelKind
 ) -> dict[str, Any]:
@@ -233,7 +274,12 @@ def run_finetune_joint(
         # Validation reads the RGB-D set's fold (never used to choose anything: validate="last").
         val = next(([s.records[i] for i in s.folds[f][1]] for s in sets if not s.rgb_only), [])
         if completed_epochs(out / "last.pt") < cfg.train.epochs:
-            fit_fold(cfg, mcfg, out, train_records, val, categories, mix_records, tcfg)
+            fold_cfg = tcfg
+            if jcfg.pretrain_epochs:
+                rgb_train = [s.records[i] for s in sets if s.rgb_only for i in s.folds[f][0]]
+                init = pretrain_fold(jcfg, mcfg, out, rgb_train, categories)
+                fold_cfg = dataclasses.replace(tcfg, init=init)
+            fit_fold(cfg, mcfg, out, train_records, val, categories, mix_records, fold_cfg)
         model, _ = load_checkpoint(out / "last.pt")
         labels = _train_labels(sets, f, extra)
         for s in sets:
@@ -283,6 +329,12 @@ def run_joint(jcfg: JointConfig, command: str = "") -> dict[str, Any]:
         "protocol": "joint",
         "variants": jcfg.variants,
         "mix_fraction": jcfg.mix_fraction,
+        "stages": {
+            "pretrain_epochs": jcfg.pretrain_epochs,
+            "warmup_synthetic": jcfg.warmup_synthetic,
+            "warmup_crops": jcfg.warmup_crops,
+            "synthetic_seed": jcfg.synthetic_seed,
+        },
         "model": kind.name,
         "mode": cfg.mode,
         "categories": list(CATEGORIES),
@@ -331,7 +383,14 @@ def joint_table(report: dict[str, Any]) -> str:
 def main(cfg: CVConfig, args: argparse.Namespace, command: str) -> dict[str, Any]:
     """``grasp-cv --protocol joint`` (``cfg`` from the shared CV options, the rest from ``args``)."""
     jcfg = JointConfig(
-        cv=cfg, variants=args.variants, note=args.note, crops_views=args.crops_views, mix_fraction=args.joint_mix
+        cv=cfg,
+        variants=args.variants,
+        note=args.note,
+        crops_views=args.crops_views,
+        mix_fraction=args.joint_mix,
+        pretrain_epochs=args.joint_pretrain_epochs,
+        warmup_synthetic=args.joint_warmup_synthetic,
+        warmup_crops=args.joint_warmup_crops,
     )
     report = run_joint(jcfg, command)
     print(joint_table(report), end="")

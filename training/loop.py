@@ -145,11 +145,13 @@ def make_checkpoint(
 ENCODER_KEYS = ("backbone", "input_size", "layout", "normalization", "alexnet_width", "lrn")
 
 
-def init_from(model: GraspNet, path: str) -> None:
+def init_from(model: GraspNet, path: str, categories: Sequence[str] = ()) -> None:
     """Start ``model`` from the weights of checkpoint ``path``.
 
     The same network but for the class head: every weight but that head (a model pretrained without
-    categories can be fine-tuned with them; that head starts fresh). A network with another grasp head
+    categories can be fine-tuned with them; that head starts fresh), and that head too where the checkpoint
+    was trained on the same ``categories`` in the same order (a class map pretrained on the crops' 209
+    objects carries into the fine-tuning). A network with another grasp head
     (e.g. a paper model started from the dense model's pretraining): the encoder alone, the heads fresh.
     """
     init = read_checkpoint(path)
@@ -171,17 +173,22 @@ def init_from(model: GraspNet, path: str) -> None:
     if mine != theirs:
         diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
         raise SystemExit(f"--init {path}: its model config differs from this run's in {diff}")
-    state = {k: v for k, v in init["model"].items() if ".classify." not in k}
+    same_classes = bool(categories) and list(init.get("categories") or []) == list(categories)
+    state = {k: v for k, v in init["model"].items() if same_classes or ".classify." not in k}
     missing, unexpected = model.load_state_dict(state, strict=False)
+    if same_classes:
+        print(f"--init {path}: class head kept (the same {len(categories)} categories)", flush=True)
     if unexpected or any(".classify." not in k for k in missing):
         raise SystemExit(f"--init {path}: weights do not fit (missing {missing}, unexpected {unexpected})")
 
 
-def _start_model(model_cfg: ModelConfig, cfg: TrainConfig, resume: dict[str, Any] | None) -> GraspNet:
+def _start_model(
+    model_cfg: ModelConfig, cfg: TrainConfig, resume: dict[str, Any] | None, categories: Sequence[str] = ()
+) -> GraspNet:
     """The network as training starts it: built, ``--init`` weights (unless resuming), frozen parts, memory layout."""
     model = build_model(model_cfg)
     if cfg.init and resume is None:
-        init_from(model, cfg.init)
+        init_from(model, cfg.init, categories)
     if cfg.freeze_backbone:
         freeze(model.backbone)
     freeze_encoder_blocks(model, cfg.freeze_blocks)
@@ -258,7 +265,7 @@ def fit(
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     spec = model_cfg.preprocess_spec()
-    model = _start_model(model_cfg, cfg, resume)
+    model = _start_model(model_cfg, cfg, resume, categories)
     progress = cfg.progress and world.is_main
     train_ds = GraspViews(
         load_samples(train_records, progress), spec, categories, True, cfg.views, cfg.seed, cfg.augment

@@ -176,6 +176,7 @@ def test_joint_mix_draws_the_rgb_only_folds_into_every_batch(
 ) -> None:
     # --joint-mix: the crops' training folds are the mix source of every fold's fine-tuning (not pooled), the
     # RGB-D folds the main one; a dense class map is read at the top grasp and pooled over the grasp region.
+    # --joint-pretrain-epochs / --joint-warmup-synthetic: each fold first pretrains on its own RGB-only folds.
     from training.models import read_checkpoint
 
     out = tmp_path / "mixed"
@@ -183,15 +184,23 @@ def test_joint_mix_draws_the_rgb_only_folds_into_every_batch(
         ["--protocol", "joint", "--data", f"crops[20]:{crops_root}", f"cornell[10]:{cornell_root}",
          "--models", "dense+cls", "--mode", "finetune", "--joint-mix", "0.5", "--folds", "2", "--views", "1",
          "--epochs", "1", "--batch-size", "4", "--input-size", "64", "--head-channels", "16", "--out", str(out),
+         "--joint-pretrain-epochs", "1", "--joint-warmup-synthetic", "2", "--joint-warmup-crops", "3",
          "--no-progress"]
     )  # fmt: skip
     report = main(args, command="grasp-cv --protocol joint --joint-mix 0.5 (test)")
-    assert report["mix_fraction"] == 0.5
+    assert report["mix_fraction"] == 0.5 and report["stages"]["pretrain_epochs"] == 1
     crops, cornell = report["results"]["crops[20]"], report["results"]["cornell[10]"]
     for k in range(2):
-        data = read_checkpoint(out / "efficientnet_lite0_dense+cls" / "joint" / f"fold{k}" / "last.pt")["data"]
-        assert data["mix_images"] == 20 - crops["rgb"]["folds"][k]["test_images"]
-        assert data["train_images"] == 10 - cornell["rgbd"]["folds"][k]["test_images"]
+        fold = out / "efficientnet_lite0_dense+cls" / "joint" / f"fold{k}"
+        final = read_checkpoint(fold / "last.pt")
+        crops_train = 20 - crops["rgb"]["folds"][k]["test_images"]
+        assert final["data"]["mix_images"] == crops_train
+        assert final["data"]["train_images"] == 10 - cornell["rgbd"]["folds"][k]["test_images"]
+        # The stages before it: the fold's crops alone, then 2 synthetic scenes beside 3 of those crops.
+        assert final["train"]["init"] == str(fold / "warmup" / "last.pt")
+        assert read_checkpoint(fold / "pretrain" / "last.pt")["data"]["train_images"] == crops_train
+        warm = read_checkpoint(fold / "warmup" / "last.pt")
+        assert warm["data"]["train_images"] == 2 + 3 and warm["train"]["init"] == str(fold / "pretrain" / "last.pt")
     for res in (crops["rgb"], cornell["rgbd"]):
         lo, hi = res["pooled_class_accuracy_ci95"]
         assert 0 <= lo <= res["pooled_class_accuracy"] <= hi <= 1

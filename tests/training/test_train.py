@@ -214,6 +214,22 @@ def test_init_moves_the_encoder_across_grasp_heads(tmp_path: Path) -> None:
         init_from(other, str(path))
 
 
+def test_init_keeps_the_class_head_only_for_the_same_categories(tmp_path: Path) -> None:
+    from training.loop import init_from
+
+    cfg = ModelConfig(head="dense", input_size=64, head_channels=16, pretrained=False, num_classes=3)
+    src = build_model(cfg)
+    path = tmp_path / "src.pt"
+    torch.save({"model": src.state_dict(), "config": src.cfg.to_dict(), "categories": ["a", "b", "c"]}, path)
+    theirs = src.state_dict()
+    for categories, kept in ((["a", "b", "c"], True), (["c", "b", "a"], False), ([], False)):
+        dst = build_model(cfg)
+        init_from(dst, str(path), categories)
+        # (the convolutions' and the linear layer's weights: a fresh batch norm's are ones, as the source's)
+        cls = [k for k, v in dst.state_dict().items() if ".classify." in k and v.ndim > 1]
+        assert cls and all(torch.equal(dst.state_dict()[k], theirs[k]) == kept for k in cls), categories
+
+
 def test_init_allows_another_depth_mode_and_the_checkpoint_keeps_its_own(tmp_path: Path) -> None:
     from training.loop import init_from
 
