@@ -21,6 +21,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import ApiKeyMiddleware
@@ -94,6 +95,27 @@ class GraspResponse(BaseModel):
 # --------------------------------------------------------------------------- ASGI middleware
 
 
+def route_path(scope: Scope) -> str:
+    """The path template of the route that served ``scope`` or would have (``/v1/grasp``), else ``unmatched``.
+
+    A request refused before routing (the body budget's 503, the 413 of a declared length, the API key's 401)
+    has no ``route`` in its scope: it is matched against the app's routes as the router would (a full match
+    first, else one that differs only in method), so that its metrics and access line carry the route it asked
+    for. ``unmatched`` is left for paths no route knows.
+    """
+    path = getattr(scope.get("route"), "path", None)
+    if path:
+        return str(path)
+    partial = None
+    for route in getattr(getattr(scope.get("app"), "router", None), "routes", ()):
+        match, _ = route.matches(scope)
+        if match is Match.FULL:
+            return str(route.path)
+        if match is Match.PARTIAL and partial is None:
+            partial = str(route.path)
+    return partial or "unmatched"
+
+
 class AccessMiddleware:
     """Request id, body-size limit, request-duration metric and one structured log line per request.
 
@@ -150,9 +172,7 @@ class AccessMiddleware:
             else:
                 await self.app(scope, receive_wrapper, send_wrapper)
         finally:
-            route = scope.get("route")
-            path = getattr(route, "path", None) or "unmatched"
-            method = f"{scope['method']} {path}"
+            method = f"{scope['method']} {route_path(scope)}"
             dt = time.perf_counter() - t0
             self.metrics.request_duration.labels("http", method, str(status)).observe(dt)
             log.info(

@@ -2,7 +2,9 @@
 
 ``GET /metrics`` serves :meth:`Metrics.render`. Names:
 
-* ``grasp_request_duration_seconds{protocol, method, status}`` histogram;
+* ``grasp_request_duration_seconds{protocol, method, status}`` histogram; ``method`` is the RPC for gRPC
+  (``Detect``, ``StreamDetect.frame``) and the HTTP method and route template for HTTP (``POST /v1/grasp``, also
+  for requests refused before routing; ``POST unmatched`` for paths no route knows);
 * ``grasp_stage_duration_seconds{stage}`` histogram, stages ``decode``,
   ``preprocess``, ``queue_wait``, ``inference``, ``postprocess`` and ``handoff`` (waits for a pool
   thread and for the event loop: all in ``timing_ms``), and what ``timing_ms`` cannot hold: ``receive``

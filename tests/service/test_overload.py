@@ -63,11 +63,10 @@ def test_over_capacity_every_request_answered_and_latency_bounded(tmp_path: Path
     # What the server did, from its own counters (/metrics): every request it finished was answered 200, refused
     # (503 / RESOURCE_EXHAUSTED) or answered at its deadline (504 / DEADLINE_EXCEEDED); never a 500 or INTERNAL.
     served = r["server_counts"]
-    by_http, by_grpc = dict(served.get("http POST /v1/grasp", {})), served.get("grpc Detect", {})
     # A POST refused before routing (the in-flight body budget answers 503 before the app sees it) is counted
-    # under the method "POST unmatched": it is one of the generator's requests, refused.
-    for status, n in served.get("http POST unmatched", {}).items():
-        by_http[status] = by_http.get(status, 0) + n
+    # under its route too (service.http_app.route_path), so "POST /v1/grasp" holds every answer to the generator.
+    by_http, by_grpc = served.get("http POST /v1/grasp", {}), served.get("grpc Detect", {})
+    assert "http POST unmatched" not in served, served
     assert set(by_http) <= {"200", "503", "504"}, served
     assert set(by_grpc) <= {"OK", "RESOURCE_EXHAUSTED", "DEADLINE_EXCEEDED"}, served
     # Overloaded for real (otherwise the test proves nothing), and still serving.
