@@ -30,7 +30,9 @@ import asyncio
 import contextlib
 import json
 import os
+import signal
 import sys
+import tempfile
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -49,6 +51,7 @@ from grasp_client.loadtest import LoadConfig, run_load
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
 from service.livestats import buckets_from_metrics_text, quantile_bucket
+from service.memtrace import read_dumps
 from testsupport.launcher import ServeProcess
 
 REPO = Path(__file__).resolve().parents[1]
@@ -71,10 +74,34 @@ class Server(ServeProcess):
     runs from the schedule).
     """
 
-    def __init__(self, model: Path | None, env: dict[str, str], nice: int = 5) -> None:
+    def __init__(self, model: Path | None, env: dict[str, str], nice: int = 5, tracemalloc_frames: int = 0) -> None:
+        # tracemalloc_frames > 0: the server traces its Python allocations (service/memtrace.py), see memtrace_dump.
+        self.memtrace_file: Path | None = None
+        if tracemalloc_frames > 0:
+            self.memtrace_file = Path(tempfile.mkdtemp(prefix="soak-tracemalloc-")) / "dumps.jsonl"
+            env = {
+                **env,
+                "GRASP_TRACEMALLOC_FRAMES": str(tracemalloc_frames),
+                "GRASP_TRACEMALLOC_FILE": str(self.memtrace_file),
+            }
         super().__init__(model, env=env, nice=nice)
         self.start()
         self.ps = psutil.Process(self.pid)
+
+    async def memtrace_dump(self, label: str, t_s: float, timeout_s: float = 120.0) -> dict[str, Any]:
+        """Ask the traced server for a dump (SIGUSR1) and return it once written, with ``label`` and ``t_s``.
+
+        The server writes it on a thread of its own while it goes on serving; this waits without blocking the load.
+        """
+        assert self.memtrace_file is not None, "the server was started without tracemalloc_frames"
+        before = len(read_dumps(self.memtrace_file))
+        self.signal(signal.SIGUSR1)
+        give_up = time.monotonic() + timeout_s
+        while len(dumps := read_dumps(self.memtrace_file)) <= before:
+            if time.monotonic() > give_up:
+                raise RuntimeError(f"no tracemalloc dump {before + 1} in {timeout_s:g} s: {self.tail()}")
+            await asyncio.sleep(0.1)
+        return {"label": label, "t_s": round(t_s, 1), **dumps[before]}
 
     def sample(self) -> dict[str, float]:
         """RSS, fds, and threads: the server's own, and gRPC's C-core pool (``event_engine``) apart."""
@@ -261,9 +288,14 @@ async def chaos(server: Server, duration_s: float, interval_s: float, out: Chaos
         await asyncio.sleep(interval_s)
 
 
+def rss_window_s(duration_s: float) -> float:
+    """The RSS windows' length: 5 min, or a third of a shorter run."""
+    return min(300.0, duration_s / 3.0)
+
+
 def window_peaks(samples: list[tuple[float, dict[str, float]]], duration_s: float) -> tuple[float, list[float]]:
-    """``(window_s, [RSS peak of each window])``: windows of 5 min, or a third of a shorter run."""
-    window = min(300.0, duration_s / 3.0)
+    """``(window_s, [RSS peak of each window])``: windows of :func:`rss_window_s`."""
+    window = rss_window_s(duration_s)
     peaks: dict[int, float] = {}
     for t, s in samples:
         k = min(int(t // window), max(0, round(duration_s / window) - 1))
@@ -293,8 +325,13 @@ async def soak(
     interval_s: float,
     chaos_interval_s: float,
     deadline_ms: int = 2000,
+    memtrace_interval_s: float | None = None,
 ) -> dict[str, Any]:
-    """``deadline_ms``: the server's ``request_timeout_ms`` (every stream frame's deadline)."""
+    """``deadline_ms``: the server's ``request_timeout_ms`` (every stream frame's deadline).
+
+    A server started with ``tracemalloc_frames`` is asked for a tracemalloc dump (:meth:`Server.memtrace_dump`)
+    when the load starts, every ``memtrace_interval_s`` of it (default: at each RSS window's end), when it ends and
+    once idle again; they are the result's ``tracemalloc``."""
     cap = await capacity(server.http)
     rate = max(3.0, load * cap["throughput_rps"])
     # Start counts after a warm-up at the soak's own mix: pools and arenas have grown to their working size.
@@ -303,11 +340,22 @@ async def soak(
         run_load(_cfg(server.grpc, concurrency=2, duration_s=2.0, rate=0.3 * rate)),
         run_load(_cfg(server.grpc, concurrency=2, duration_s=2.0, rate=0.3 * rate, stream=True)),
     )
-    await asyncio.sleep(1.0)
+    traced = server.memtrace_file is not None
+    trace_every = memtrace_interval_s or rss_window_s(duration_s)
+    dumps = [await server.memtrace_dump("start", 0.0)] if traced else []
+    await asyncio.sleep(1.0)  # (also lets the dump's thread end before the start counts)
     start = server.sample()
     start_inventory = server.inventory()
     samples: list[tuple[float, dict[str, float]]] = []
     t0 = time.perf_counter()
+
+    async def tracing() -> None:
+        k = 1
+        # The last window's end is the load's end, dumped after it.
+        while k * trace_every < duration_s - 1.0:
+            await asyncio.sleep(max(0.0, t0 + k * trace_every - time.perf_counter()))
+            dumps.append(await server.memtrace_dump(f"t={k * trace_every:g}s", time.perf_counter() - t0))
+            k += 1
 
     async def sampler() -> None:
         while True:
@@ -315,6 +363,7 @@ async def soak(
             await asyncio.sleep(interval_s)
 
     sampling = asyncio.create_task(sampler())
+    trace_task = asyncio.create_task(tracing()) if traced else None
     ch = Chaos()
     kw = {"duration_s": duration_s, "warmup_s": 0.0, "timeout_s": 10.0}
     counts_before = server_counts(server)
@@ -326,6 +375,11 @@ async def soak(
         chaos(server, duration_s, chaos_interval_s, ch),
     )
     sampling.cancel()
+    if trace_task is not None:
+        trace_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await trace_task
+        dumps.append(await server.memtrace_dump("load_end", time.perf_counter() - t0))
     served = counts_between(counts_before, server_counts(server))
 
     # Idle again: connections closed, pools idle. Counts must come back to where they started (gRPC's own
@@ -348,6 +402,8 @@ async def soak(
     if not back(after):
         now = server.inventory()
         not_back = {part: _difference(start_inventory[part], now[part]) for part in ("fds", "threads")}
+    if traced:
+        dumps.append(await server.memtrace_dump("after", time.perf_counter() - t0))
     t = np.array([s[0] for s in samples])
     rss = np.array([s[1]["rss_mib"] for s in samples])
     half = t >= t[-1] / 2 if len(t) else t.astype(bool)
@@ -388,6 +444,7 @@ async def soak(
         },
         "not_back": not_back,
         "samples": [{"t": round(a, 1), **b} for a, b in samples],
+        **({"tracemalloc": {"interval_s": trace_every, "dumps": dumps}} if traced else {}),
     }
 
 
@@ -429,6 +486,33 @@ def print_soak(r: dict[str, Any]) -> None:
         f"gRPC's pool start {r['grpc_pool_threads']['start']} max {r['grpc_pool_threads']['max']} "
         f"after {r['grpc_pool_threads']['after']}"
     )
+    if "tracemalloc" in r:
+        print_memtrace(r["tracemalloc"])
+
+
+def print_memtrace(t: dict[str, Any], top: int = 8) -> None:
+    """The dumps of a traced soak: RSS beside traced Python memory and glibc's heap; the largest sites of the most
+    traced dump and of the idle one after the load."""
+    dumps = t["dumps"]
+    if not dumps:
+        return
+    mib = 2.0**-20
+    print(
+        f"  tracemalloc ({dumps[0]['frames']} frames), MiB: RSS | traced now, peak since the previous dump | "
+        "malloc in use, free in its arenas"
+    )
+    for d in dumps:
+        m = d["malloc"] or {}
+        heap = f"{m['in_use_bytes'] * mib:7.1f} {m['free_bytes'] * mib:7.1f}" if m else "    n/a"
+        print(
+            f"    {d['label']:>9s} at {d['t_s']:6.0f} s: {(d['rss_bytes'] or 0) * mib:7.1f} | "
+            f"{d['traced_current_bytes'] * mib:7.1f} {d['traced_peak_bytes'] * mib:7.1f} | {heap}"
+        )
+    most = max(dumps, key=lambda d: d["traced_current_bytes"])
+    for d in [most] + [d for d in dumps if d["label"] == "after" and d is not most]:
+        print(f"  largest Python allocation sites at {d['label']} ({d['traced_current_bytes'] * mib:.1f} MiB traced):")
+        for site in d["top_lines"][:top]:
+            print(f"    {site['size_bytes'] * mib:8.2f} MiB {site['count']:7d} blocks  {site['site']}")
 
 
 def print_overload(r: dict[str, Any]) -> None:
@@ -477,12 +561,38 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--env", action="append", default=[], metavar="NAME=VALUE", help="extra server environment (A/B runs)"
     )
+    ap.add_argument(
+        "--tracemalloc",
+        type=int,
+        default=0,
+        metavar="N",
+        help="soak: trace the server's Python allocations with N frames and dump the largest sites into the result "
+        "(start, each window's end, the load's end, idle after it); slows the server",
+    )
+    ap.add_argument(
+        "--tracemalloc-interval",
+        type=float,
+        default=None,
+        metavar="S",
+        help="seconds between the dumps during the load (default: the RSS window, 5 min or a third of the run)",
+    )
     args = ap.parse_args(argv)
+    if args.tracemalloc and args.mode != "soak":
+        ap.error("--tracemalloc is for soak runs")
     env = {"GRASP_MAX_QUEUE": "32", "GRASP_REQUEST_TIMEOUT_MS": "2000", **extra_env(args.env)}
-    server = Server(args.model, env)
+    server = Server(args.model, env, tracemalloc_frames=args.tracemalloc)
     try:
         if args.mode == "soak":
-            r = asyncio.run(soak(server, args.duration, args.load or 0.7, args.sample_interval, args.chaos_interval))
+            r = asyncio.run(
+                soak(
+                    server,
+                    args.duration,
+                    args.load or 0.7,
+                    args.sample_interval,
+                    args.chaos_interval,
+                    memtrace_interval_s=args.tracemalloc_interval,
+                )
+            )
             print_soak(r)
         else:
             r = asyncio.run(overload(server, args.duration, args.load or 2.0, 2.0))

@@ -5,7 +5,8 @@
 Flags override ``GRASP_*`` environment settings. SIGTERM (or Ctrl-C) stops
 taking new work, finishes what is in flight within ``shutdown_grace_s`` and
 exits 0. SIGHUP reloads the model file (as ``POST /v1/models/reload``; a
-broken file is logged and the old model keeps serving). A missing, corrupt or
+broken file is logged and the old model keeps serving). With ``GRASP_TRACEMALLOC_FRAMES``
+set, SIGUSR1 writes the largest Python allocation sites (:mod:`service.memtrace`). A missing, corrupt or
 mismatched model fails start-up with one line naming it (exit status 2), not a
 traceback.
 """
@@ -27,6 +28,7 @@ from pydantic import ValidationError
 from service.settings import DEFAULT_MODEL, Settings, apply_opencv_limits
 
 if TYPE_CHECKING:
+    from service.memtrace import MemTrace
     from service.runtime import OnnxRuntime
 
 log = logging.getLogger("service.cli")
@@ -59,7 +61,7 @@ def configure_logging(level: str) -> None:
     access.propagate = False
 
 
-async def serve(settings: Settings, runtime: OnnxRuntime) -> None:
+async def serve(settings: Settings, runtime: OnnxRuntime, memtrace: MemTrace | None = None) -> None:
     from service.server import GraspServer
 
     server = GraspServer(settings, runtime)
@@ -76,6 +78,8 @@ async def serve(settings: Settings, runtime: OnnxRuntime) -> None:
         task.add_done_callback(reloads.discard)
 
     loop.add_signal_handler(signal.SIGHUP, on_hup)
+    if memtrace is not None:
+        loop.add_signal_handler(signal.SIGUSR1, memtrace.dump_in_thread)
     await server.start()
     # One line on stdout that scripts (and tests) can wait for.
     host = settings.host
@@ -123,6 +127,14 @@ def cli(argv: list[str] | None = None) -> None:
     from service.runtime import ModelLoadError, OnnxRuntime, ProvidersUnavailable
     from service.server import StartupError
 
+    memtrace = None
+    if settings.tracemalloc_frames > 0:
+        # After the imports (their modules are a fixed size, and tracing them would make every dump several
+        # times slower), before the model is loaded.
+        from service.memtrace import start
+
+        memtrace = start(settings)
+
     try:
         runtime = OnnxRuntime(settings.model, settings)
     except ModelLoadError as exc:
@@ -131,7 +143,7 @@ def cli(argv: list[str] | None = None) -> None:
         _fail(f"{exc}{hint}")
         return
     try:
-        asyncio.run(serve(settings, runtime))
+        asyncio.run(serve(settings, runtime, memtrace))
     except StartupError as exc:
         _fail(str(exc))
     sys.exit(0)

@@ -118,6 +118,17 @@ class Settings(BaseSettings):
         default=None, description="PEM CA bundle: when set, gRPC clients must present a certificate it signed (mTLS)"
     )
 
+    tracemalloc_frames: int = Field(
+        default=0,
+        ge=0,
+        description="0: off. N > 0: trace Python allocations with N frames each (tracemalloc, from start-up), and "
+        "at each SIGUSR1 append the largest allocation sites to tracemalloc_file (service/memtrace.py); slows the "
+        "server",
+    )
+    tracemalloc_file: Path | None = Field(
+        default=None, description="JSON-lines file the tracemalloc dumps are appended to (needed with frames > 0)"
+    )
+
     @field_validator("providers")
     @classmethod
     def _known_providers(cls, value: str) -> str:
@@ -136,6 +147,8 @@ class Settings(BaseSettings):
             raise ValueError(
                 "max_inflight_grpc_bytes must be at least grpc_max_message_bytes, or the largest messages never fit"
             )
+        if self.tracemalloc_frames > 0 and self.tracemalloc_file is None:
+            raise ValueError("tracemalloc_frames needs tracemalloc_file (where the dumps go)")
         if self.api_key is not None:
             key = self.api_key.get_secret_value()
             if not key:
