@@ -30,6 +30,7 @@ import asyncio
 import contextlib
 import json
 import os
+import shutil
 import signal
 import sys
 import tempfile
@@ -130,7 +131,10 @@ class Server(ServeProcess):
         return {"fds": dict(fds), "threads": dict(threads)}
 
     def stop(self, timeout: float = 60.0) -> int:
-        return super().stop(timeout)
+        rc = super().stop(timeout)
+        if self.memtrace_file is not None:  # the dumps are in the result by now
+            shutil.rmtree(self.memtrace_file.parent, ignore_errors=True)
+        return rc
 
 
 def _cfg(target: str, **kw: Any) -> LoadConfig:
