@@ -3,17 +3,18 @@
 Two recipes (docs/training.md, "The bundled recipe"), every stage a ``grasp-train`` / ``grasp-cv`` run of its own,
 each resumable (a stage whose output is complete is skipped; a stage cut short resumes from its checkpoint).
 
-``--recipe mixed`` (the default, the bundled model's): one training, from ImageNet weights, on the RGB-D images
-of ``cornell/`` and ``jacquard/`` with ``--mix-fraction`` of every batch drawn from ``cornell-crops`` (RGB only),
-so the crop scenes stay in training throughout, and a dense class map over the 15 categories:
+``--recipe staged-mixed`` (the default, the bundled model's): the stages of ``staged`` below, with the 15
+categories of ``cornell-crops/objects.csv`` learnt from the crops (a dense class map) and the crops kept in
+``--mix-fraction`` of every fine-tuning batch (no forgetting):
 
-1. ``cv`` (with ``--cv``): the same training once per fold of the joint cross-validation
+1. ``pretrain`` on ``cornell-crops`` (one view, categories), 1b. ``warmup`` (synthetic RGB-D beside crops);
+2. ``cv`` (with ``--cv``): those stages and the fine-tuning once per fold of the joint cross-validation
    (``grasp-cv --protocol joint``): object-wise folds over ``cornell-crops`` (blocks of object ids),
-   ``cornell/`` and ``jacquard/`` at once, each fold's model tested on all three (RGB-D sets with and
-   without depth), with 95 % intervals over objects. Written to ``WORK/cv-joint/cv.json``; ``--int8-cv``
-   then scores int8 against fp32 on the same folds.
-2. ``final``: that training on every image.
-3. ``export``: as below.
+   ``cornell/`` and ``jacquard/`` at once, each fold trained only on its training side and tested on all
+   three (RGB-D sets with and without depth), with 95 % intervals over objects. Written to
+   ``WORK/cv-joint/cv.json``; ``--int8-cv`` then scores int8 against fp32 on the same folds;
+3. ``final``: the fine-tuning on every Cornell and Jacquard image, the crops mixed into every batch;
+4. ``export``: as below.
 
 ``--recipe staged`` (the bundles up to 2026-12-21):
 
@@ -67,7 +68,7 @@ DEFAULT_DATA = Path("..") / "shared" / "data"  # relative to the repository: car
 PRECISIONS = ("fp32", "int8")
 PRECISION_CHOICES = ("auto", *PRECISIONS)
 STAGES = ("pretrain", "warmup", "cv", "final", "export")
-RECIPES = ("mixed", "staged")
+RECIPES = ("staged-mixed", "staged")
 CV_RUNS = ("cornell-object", "jacquard-object", "cornell-image")
 #: the training flags of the recipe this command takes (their defaults, grasp-train's, are the recipe's);
 #: ``--precision`` is the training's as ``--train-precision`` (``--precision`` picks the bundled model's)
@@ -214,8 +215,8 @@ def build(a: argparse.Namespace, run: Runners | None = None) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     _, _, crops = _sources(a)
     common = recipe_args(a) + (["--no-progress"] if a.no_progress else [])
-    if a.recipe == "mixed":
-        return _build_mixed(a, work, common, run, t0)
+    if a.recipe == "staged-mixed":
+        return _build_staged_mixed(a, work, common, run, t0)
 
     _progress("stage 1: pretrain on cornell-crops (RGB only)")
     pre = run.train(
@@ -240,48 +241,65 @@ def build(a: argparse.Namespace, run: Runners | None = None) -> dict[str, Any]:
     return _export(a, work, final, cv_reports, t0)
 
 
-def mixed_args(a: argparse.Namespace) -> list[str]:
-    """The mixed recipe's options beside :func:`recipe_args`: views, depth dropout, the crops' share of a batch."""
+def _joint_cv_args(a: argparse.Namespace, common: list[str]) -> list[str]:
+    """``--recipe staged-mixed``'s cross-validation: the same stages, per fold, on that fold's training side."""
+    cornell, jacquard, crops = _sources(a)
     return [
+        "--protocol", "joint", "--mode", "finetune", "--models", "dense+cls",
+        "--data", crops, cornell, jacquard, "--folds", str(a.cornell_folds),
+        "--joint-mix", str(a.mix_fraction), "--joint-pretrain-epochs", str(a.pretrain_epochs),
+        "--joint-warmup-synthetic", str(a.warmup_synthetic), "--joint-warmup-crops", str(a.warmup_crops),
+        "--epochs", str(a.finetune_epochs), *[x for x in common if x not in ("--head", "dense")],
         "--views", str(a.views), "--depth-dropout", str(a.depth_dropout), "--depth-cutout", str(a.depth_cutout),
     ]  # fmt: skip
 
 
-def _build_mixed(a: argparse.Namespace, work: Path, common: list[str], run: Runners, t0: float) -> dict[str, Any]:
-    """``--recipe mixed``: the joint cross-validation (``--cv``), the final training, the export."""
+def _build_staged_mixed(
+    a: argparse.Namespace, work: Path, common: list[str], run: Runners, t0: float
+) -> dict[str, Any]:
+    """``--recipe staged-mixed``: the stages of ``staged`` with the 15 categories learnt from the crops and the
+    crops kept in ``--mix-fraction`` of every fine-tuning batch; its cross-validation is the joint one."""
     cornell, jacquard, crops = _sources(a)
-    if a.until in ("pretrain", "warmup"):
-        raise SystemExit(f"--until {a.until}: the mixed recipe has no such stage (its stages: cv, final, export)")
+    # As each fold's stages before its fine-tuning (training.joint_cv.pretrain_fold): one view, categories, no
+    # depth dropout (the crops have no depth; the synthetic scenes are there to teach it).
+    stage = ["--val-fraction", "0", "--validate", "last", "--views", "1", "--depth-dropout", "0.0", "--classify"]
+    _progress("stage 1: pretrain on cornell-crops (RGB only, 15 categories)")
+    init = run.train(work / "pretrain", ["--data", crops, *stage, *common], a.pretrain_epochs)
+    if a.until == "pretrain":
+        return {"pretrain": str(init)}
+    if a.warmup_synthetic:
+        _progress(f"stage 1b: depth warm-up on {a.warmup_synthetic} synthetic RGB-D scenes + {a.warmup_crops} crops")
+        data = [
+            "--data",
+            f"synthetic:{a.warmup_synthetic}:{a.synthetic_seed}",
+            f"crops[{a.warmup_crops}]:{Path(a.data) / 'cornell-crops'}",
+        ]
+        init = run.train(work / "warmup", [*data, *stage, "--init", str(init), *common], a.warmup_epochs)
+    if a.until == "warmup":
+        return {"warmup": str(init)}
     cv_reports: dict[str, Any] = {}
     cv_dir = work / "cv-joint"
     if a.cv:
-        _progress(f"stage 1: joint cross-validation (crops, Cornell, Jacquard; object-wise) -> {cv_dir}")
-        cv_reports["joint"] = run.cv(
-            [
-                "--protocol", "joint", "--mode", "finetune", "--models", "dense+cls",
-                "--data", crops, cornell, jacquard, "--folds", str(a.cornell_folds),
-                "--joint-mix", str(a.mix_fraction), "--epochs", str(a.mixed_epochs),
-                *[x for x in common if x not in ("--head", "dense")], *mixed_args(a), "--out", str(cv_dir),
-            ]
-        )  # fmt: skip
+        _progress(f"stage 2: joint cross-validation (crops, Cornell, Jacquard; object-wise) -> {cv_dir}")
+        cv_reports["joint"] = run.cv([*_joint_cv_args(a, common), "--out", str(cv_dir)])
     elif (cv_dir / "cv.json").is_file():
         cv_reports["joint"] = json.loads((cv_dir / "cv.json").read_text())
     if a.int8_cv:
         if not (cv_dir / "cv.json").is_file():
             raise SystemExit("--int8-cv needs the joint cross-validation: add --cv")
-        _progress(f"stage 1: int8 against fp32 on the joint folds -> {cv_dir / 'int8_cv.json'}")
+        _progress(f"stage 2: int8 against fp32 on the joint folds -> {cv_dir / 'int8_cv.json'}")
         rep = int8_cv.run(cv_dir, command="make default-model --int8-cv")
         (cv_dir / "int8_cv.json").write_text(json.dumps(rep, indent=2) + "\n")
     if a.until == "cv":
         return {"cv": {k: _cv_summary(r) for k, r in cv_reports.items()}}
-    _progress("stage 2: the mixed training on every image")
+    _progress("stage 3: fine-tuning on every Cornell and Jacquard image, the crops in every batch")
     final = run.train(
         work / "final",
         [
             "--data", cornell, jacquard, "--mix", crops, "--mix-fraction", str(a.mix_fraction),
-            "--val-fraction", "0", "--validate", "last", "--classify", *common, *mixed_args(a),
+            "--val-fraction", "0", "--validate", "last", "--classify", *common, *_finetune_args(a, init),
         ],
-        a.mixed_epochs,
+        a.finetune_epochs,
     )  # fmt: skip
     if a.until == "final":
         return {"final": str(final)}
@@ -308,10 +326,12 @@ def _export(
         f"EfficientNet-Lite0 ({a.layout.upper()} input, depth as "
         f"{'height above the table' if a.depth_mode == 'table' else 'range'}); depth optional: "
     )
-    if a.recipe == "mixed":
+    if a.recipe == "staged-mixed":
         desc += (
-            f"trained on Cornell and Jacquard RGB-D with depth dropout, {a.mix_fraction:.0%} of every batch "
-            "RGB-only Cornell crop views (15 categories from 209 objects)."
+            "pretrained on RGB-only Cornell crop views (15 categories, 209 objects)"
+            + (", warmed up on synthetic RGB-D scenes" if a.warmup_synthetic else "")
+            + f", fine-tuned on Cornell and Jacquard RGB-D with depth dropout, {a.mix_fraction:.0%} of every batch "
+            "crop views."
         )
     else:
         desc += (
@@ -435,12 +455,14 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--until", default="export", choices=STAGES, help="stop after this stage")
     p.add_argument(
         "--recipe",
-        default="mixed",
+        default="staged-mixed",
         choices=RECIPES,
-        help="mixed: one training with crops in every batch (the bundled model); staged: pretrain, warm-up, fine-tune",
+        help="staged-mixed (the bundled model's): pretrain on the crops with 15 categories, warm up, fine-tune with "
+        "the crops in every batch, cross-validated jointly; staged: the bundles up to 2026-12-21",
     )
-    p.add_argument("--mix-fraction", type=float, default=0.75, help="mixed: share of every batch from cornell-crops")
-    p.add_argument("--mixed-epochs", type=int, default=6, help="mixed: epochs (passes over the RGB-D views)")
+    p.add_argument(
+        "--mix-fraction", type=float, default=0.5, help="staged-mixed: share of every fine-tuning batch from the crops"
+    )
     p.add_argument(
         "--precision",
         default="auto",

@@ -66,34 +66,40 @@ def test_the_recipe_options_are_grasp_trains_defaults() -> None:
     assert train_parser().parse_args(["--data", "x", *argv]) == train_parser().parse_args(["--data", "x"])
 
 
-def test_the_mixed_recipe_cross_validates_and_trains_the_same_run(tmp_path: Path) -> None:
-    # --recipe mixed (the default): the joint CV's folds and the final model are one training recipe, so the
-    # CV measures what is bundled; both command lines parse as grasp-cv and grasp-train runs.
-    import shlex
-
+def test_the_staged_mixed_recipe_cross_validates_the_stages_it_trains(tmp_path: Path) -> None:
+    # --recipe staged-mixed (the default): the joint CV's folds run the stages the bundled model is trained by,
+    # each on its own training side; every command line parses as a grasp-cv or grasp-train run.
     from export.default_model import Runners, build
     from export.default_model import get_args_parser as recipe_parser
     from training.cv import get_args_parser as cv_parser
     from training.train import get_args_parser as train_parser
 
-    calls: dict[str, list[str]] = {}
+    trains: dict[str, Any] = {}
+    cvs: list[Any] = []
 
     def train(out: Path, argv: list[str], epochs: int) -> Path:
-        calls["train"] = [*argv, "--epochs", str(epochs), "--out", str(out)]
+        trains[out.name] = train_parser().parse_args([*argv, "--epochs", str(epochs), "--out", str(out)])
         return out / "last.pt"
 
     def cv(argv: list[str]) -> dict[str, Any]:
-        calls["cv"] = argv
+        cvs.append(cv_parser().parse_args(argv))
         return {"results": {}}
 
     a = recipe_parser().parse_args(["--work", str(tmp_path), "--data", "DATA", "--cv", "--until", "final"])
     build(a, Runners(train=train, cv=cv))
-    c = cv_parser().parse_args(calls["cv"])
-    t = train_parser().parse_args(calls["train"])
-    assert c.protocol == "joint" and c.mode == "finetune" and c.models == ["dense+cls"], shlex.join(calls["cv"])
+    (c,) = cvs
+    pre, warm, final = trains["pretrain"], trains["warmup"], trains["final"]
+    assert c.protocol == "joint" and c.mode == "finetune" and c.models == ["dense+cls"]
     assert c.data == ["crops:DATA/cornell-crops", "cornell:DATA/cornell", "jacquard:DATA/jacquard"]
-    assert t.data == ["cornell:DATA/cornell", "jacquard:DATA/jacquard"] and t.mix == ["crops:DATA/cornell-crops"]
-    assert t.classify and c.joint_mix == t.mix_fraction == 0.75
+    # The stages before the fine-tuning, as training.joint_cv.pretrain_fold runs them per fold.
+    assert pre.data == ["crops:DATA/cornell-crops"] and pre.epochs == c.joint_pretrain_epochs == 3
+    assert warm.data == ["synthetic:600:7", "crops[600]:DATA/cornell-crops"] and c.joint_warmup_synthetic == 600
+    assert warm.init == str(tmp_path / "pretrain" / "last.pt") and final.init == str(tmp_path / "warmup" / "last.pt")
+    for stage in (pre, warm):
+        assert stage.classify and stage.views == 1 and stage.depth_dropout == 0.0 and stage.val_fraction == 0
+    assert final.data == ["cornell:DATA/cornell", "jacquard:DATA/jacquard"] and final.mix == [
+        "crops:DATA/cornell-crops"
+    ]
+    assert final.classify and c.joint_mix == final.mix_fraction == 0.5
     for key in ("epochs", "views", "depth_dropout", "depth_mode", "lr", "batch_size", "freeze_blocks", "backbone"):
-        assert getattr(c, key) == getattr(t, key), key
-    assert not t.init and not c.init  # from ImageNet weights, as every fold: no fold's test objects were seen first
+        assert getattr(c, key) == getattr(final, key), key
