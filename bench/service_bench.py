@@ -10,7 +10,9 @@ alternating rounds, so that other load on this shared machine weighs on both sid
 1. **model**: the model alone in onnxruntime (the server's own session settings, ``OnnxRuntime``), batch
    1 to 16: ms per batch and images/s; its batch-1 time and its best images/s.
 2. **latency at concurrency 1**, each transport against the same work done in-process (the *bare
-   pipeline*: ``decode_stored`` + ``prepare`` + ``predict`` + ``rank`` on the same bytes or arrays): HTTP
+   pipeline*: ``decode_stored`` + ``prepare`` + ``predict`` + ``rank`` on the same bytes or arrays), and
+   the *minimal pipeline* of issue 27 on the same files (bench/minimal_pipeline.py: ``cv2.imdecode``, the
+   centred crop and resize, a linear depth channel, the model, an argmax; no ``rank``): HTTP
    multipart, HTTP JSON (base64), gRPC ``Detect`` raw pixels and encoded files, one gRPC ``StreamDetect``
    stream of raw frames (one frame in flight, so its latency is per frame). For each, the server's own
    breakdown, mean ms per request from its ``grasp_stage_duration_seconds`` (the stages of ``timing_ms``
@@ -23,11 +25,16 @@ alternating rounds, so that other load on this shared machine weighs on both sid
 4. **batching**: ``--clients`` closed-loop HTTP multipart clients, and as many gRPC raw ``Detect``
    clients, against ``on`` and ``off``: req/s and their ratio, beside the model's own batching gain;
    the server's CPU per answer thread by thread; ``on``'s batch sizes.
-5. **ceilings**: for each target, what this run's own figures leave room for: the bare pipeline on raw
+5. **ceilings**: for each of issue 13's targets, what this run's own figures leave room for: the bare pipeline on raw
    arrays against the model's batch-1 time (a stream cannot be faster than the work it runs); the CPU
    per frame that 0.7x of the model's best leaves on these cores, against what server and client spent;
    the gain batching would give if it cut the model's CPU per answer to the model alone's cheapest and
    nothing else.
+   Then the **issue 27 targets** (bench/service_targets.py): one raw stream's p50 beyond the model's batch-1 time
+   against that time (<= 0.6x), HTTP multipart's p50 against the minimal pipeline's (<= 1.4x), and on
+   ``--streams`` streams the server's CPU per frame outside the model against the model alone's cheapest CPU
+   per image (<= 0.5x); each ratio with the raw figures it comes from, also under ``targets_issue27`` in
+   ``--json``.
 6. ``--profile DIR``: py-spy flame graphs of the ``on`` server under load from ``--profile-clients``
    clients for ``--profile-seconds`` each: ``DIR/{http-multipart,http-json,grpc-raw,grpc-encoded}.svg``.
 
@@ -54,6 +61,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.minimal_pipeline import minimal
 from bench.service_bench_harness import (
     BATCHES,
     STAGE_ORDER,
@@ -75,7 +83,8 @@ from bench.service_bench_harness import (
     samples_ms,
     stage_means,
 )
-from bench.threadcpu import MODEL_ROLES, python_thread_names
+from bench.service_targets import issue27, print_issue27
+from bench.threadcpu import model_and_rest, python_thread_names
 from service.card import ModelCard
 from service.inputs import decode_stored, prepare
 from service.postprocess import rank
@@ -164,7 +173,7 @@ class ModelFigures:
     best_setup: str
     best_b: int
     gains: dict[str, float]
-    cpu_floor: float  # CPU ms per image of the model alone at its cheapest
+    cpu_floor: float  # CPU ms per image of the model alone at its cheapest (min over set-ups and batch sizes)
 
 
 @dataclass
@@ -243,7 +252,7 @@ def measure_rounds(b: Bench, rt: OnnxRuntime, card: ModelCard) -> tuple[Curve, L
     server's stage sums per transport (and the samples per round)."""
     args, skip, p, on = b.args, b.skip, b.p, b.on
     curve: Curve = {}
-    lat: dict[str, list[float]] = {k: [] for k in ("bare-bytes", "bare-raw", "null-stream", *TRANSPORTS)}
+    lat: dict[str, list[float]] = {k: [] for k in ("bare-bytes", "bare-raw", "minimal", "null-stream", *TRANSPORTS)}
     lat.update({f"base {k}": [] for k in b.base_kinds})
     stage_d: dict[str, dict[Any, float]] = {k: {} for k in TRANSPORTS}
     n = max(1, args.requests // args.rounds)
@@ -258,6 +267,7 @@ def measure_rounds(b: Bench, rt: OnnxRuntime, card: ModelCard) -> tuple[Curve, L
             continue
         lat["bare-bytes"] += samples_ms(bare(rt, card, p.rgb_bytes, p.depth_bytes), n)
         lat["bare-raw"] += samples_ms(bare(rt, card, p.rgb, p.depth), n)
+        lat["minimal"] += samples_ms(minimal(rt, p.rgb_bytes, p.depth_bytes), n)
         lat["null-stream"] += samples_ms(made["null-stream"][0], n)
         for k in TRANSPORTS:
             call = made[k][0]
@@ -298,6 +308,8 @@ def report_model(b: Bench, curve: Curve, result: dict[str, Any]) -> ModelFigures
         f"   batch-1 time {model_b1_ms:.2f} ms ({b1_setup}); best {model_best:.1f} img/s ({best_setup}, batch "
         f"{best_b}); best batch against batch 1: " + ", ".join(f"{st} {g:.2f}x" for st, g in gains.items())
     )
+    floor_at = min(cpu_of, key=lambda k: cpu_of[k])
+    print(f"   cheapest CPU per image: {cpu_of[floor_at]:.2f} ms ({floor_at[0]}, batch {floor_at[1]})")
     result["model"].update(
         {
             "b1_ms": model_b1_ms,
@@ -305,9 +317,11 @@ def report_model(b: Bench, curve: Curve, result: dict[str, Any]) -> ModelFigures
             "best_img_s": model_best,
             "best": [best_setup, best_b],
             "batching_gain": gains,
+            "cpu_floor_ms_per_img": cpu_of[floor_at],
+            "cpu_floor_at": list(floor_at),
         }
     )
-    return ModelFigures(model_b1_ms, model_best, best_setup, best_b, gains, min(cpu_of.values()))
+    return ModelFigures(model_b1_ms, model_best, best_setup, best_b, gains, cpu_of[floor_at])
 
 
 #: Each transport's bare pipeline, and the (protocol, method) of its requests in the server's metrics.
@@ -336,8 +350,9 @@ def report_latency(b: Bench, latency: Latency, fig: ModelFigures, result: dict[s
     print(f"\n2. latency at concurrency 1, median of {n * args.rounds} ({args.rounds} alternating rounds):")
     print(f"   bare pipeline in-process, bytes (decode+preprocess+inference+rank): {med['bare-bytes']:6.2f} ms")
     print(f"   bare pipeline in-process, raw arrays:                                {med['bare-raw']:6.2f} ms")
+    print(f"   minimal pipeline in-process, files (cv2 decode, crop, resize, model): {med['minimal']:6.2f} ms")
     print(f"   gRPC alone, a stream to a server doing nothing (null_grpc.py):     {med['null-stream']:6.2f} ms")
-    result["latency"] = {"bare-bytes": med["bare-bytes"], "bare-raw": med["bare-raw"]}
+    result["latency"] = {"bare-bytes": med["bare-bytes"], "bare-raw": med["bare-raw"], "minimal": med["minimal"]}
     result["latency"]["null-stream"] = med["null-stream"]
     hdr = "".join(f"{s[:9]:>10s}" for s in (*STAGE_ORDER, "encode"))
     print(f"   {'transport':15s}{'p50':>8s}{'/bare':>7s}{'/model':>7s}{'mean':>8s}{'server':>8s}{'rest':>7s}{hdr}")
@@ -371,7 +386,8 @@ def report_latency(b: Bench, latency: Latency, fig: ModelFigures, result: dict[s
         )
         result["latency"][f"baseline {k}"] = base_p50
     print("   (stages: the server's mean ms per request; server: its own request time; rest: mean - server,")
-    print("    i.e. the client and the sockets. Targets: HTTP multipart <= 1.3x bare; stream <= 1.3x model b1)")
+    print("    i.e. the client and the sockets. Issue 13's targets: HTTP multipart <= 1.3x bare; stream <= 1.3x")
+    print("    model b1; issue 27's: below)")
 
 
 def section_streams(b: Bench, fig: ModelFigures, result: dict[str, Any]) -> None:
@@ -392,7 +408,8 @@ def section_streams(b: Bench, fig: ModelFigures, result: dict[str, Any]) -> None
     per = ", ".join(f"{a:.0f}/{c:.0f}" for a, c in zip(fps, best_rates, strict=True))
     print(
         f"   {f_mean:.1f} frames/s = {f_mean / m_mean:.2f}x the model's best ({m_mean:.1f} img/s, {fig.best_setup}"
-        f" batch {fig.best_b}, measured between the rounds; target >= 0.7x); errors {errs}; rounds fps/model {per}"
+        f" batch {fig.best_b}, measured between the rounds; issue 13's target >= 0.7x); errors {errs}; "
+        f"rounds fps/model {per}"
     )
     per_frame, client_ms = stream_cpu.server_ms(), stream_cpu.client_ms()
     print("   " + cpu_line(per_frame, "frame", f_mean) + f"; client {client_ms:.1f}")
@@ -475,7 +492,7 @@ def section_batching(b: Bench, fig: ModelFigures, result: dict[str, Any]) -> Non
     print(
         "   the model's own gain from batching (its best batch against batch 1): "
         + ", ".join(f"{st} {g:.2f}x" for st, g in fig.gains.items())
-        + "; target for HTTP >= 1.5x"
+        + "; issue 13's target for HTTP >= 1.5x"
     )
     print(f"   'on' ran {nb:.0f} batches, mean size {mean_b:.2f}: {batch_sizes_line(buckets)}")
     result["batching"]["on_batches"] = {"count": nb, "mean": mean_b}
@@ -499,9 +516,7 @@ def ceilings(result: dict[str, Any], model_b1_ms: float, model_cpu_floor: float,
         st = result["streams"]
         want = 0.7 * st["model_best_img_s"]
         budget = cores * 1000 / want
-        srv = st["server_cpu_ms_per_frame"]
-        model = sum(srv.get(k, 0.0) for k in MODEL_ROLES)
-        rest = sum(srv.values()) - model
+        model, rest = model_and_rest(st["server_cpu_ms_per_frame"])
         out["streams_cpu_budget_ms_per_frame"] = budget
         lines.append(
             f"{st['streams']} streams: 0.7x is {want:.1f} frames/s, which leaves {budget:.1f} CPU ms per frame on "
@@ -511,9 +526,9 @@ def ceilings(result: dict[str, Any], model_b1_ms: float, model_cpu_floor: float,
         )
     if "batching" in result and "http-multipart" in result["batching"]:
         off = result["batching"]["http-multipart"]["server_cpu_ms_per_answer_by_thread"]["off"]
-        total = sum(off.values())
-        model = sum(off.get(k, 0.0) for k in MODEL_ROLES)
-        ceiling = total / (total - model + model_cpu_floor)
+        model, rest = model_and_rest(off)
+        total = model + rest
+        ceiling = total / (rest + model_cpu_floor)
         out["batching_http_ceiling"] = ceiling
         lines.append(
             f"batching, HTTP: 'off' spends {total:.1f} server CPU ms per answer, {model:.1f} of them in the model; "
@@ -521,7 +536,7 @@ def ceilings(result: dict[str, Any], model_b1_ms: float, model_cpu_floor: float,
             f"modes kept the cores busy, 'on' would gain {ceiling:.2f}x (target 1.5x)"
         )
     if lines:
-        print("\n5. what the unmet targets leave room for (this run's figures):")
+        print("\n5. what issue 13's unmet targets leave room for (this run's figures):")
         for line in lines:
             print("   " + line)
     return out
@@ -576,6 +591,9 @@ def main(args: argparse.Namespace) -> int:
         if "batching" not in skip:
             section_batching(b, fig, result)
         result["ceilings"] = ceilings(result, fig.b1_ms, fig.cpu_floor, alone.cores)
+        result["targets_issue27"] = issue27(result)
+        print_issue27(result["targets_issue27"])
+        sys.stdout.flush()
         if args.profile is not None:
             section_profiles(b)
     finally:

@@ -40,6 +40,13 @@ OTHER = "other python"
 #: The roles whose CPU is the model's.
 MODEL_ROLES = ("model: inference threads", NATIVE_MODEL)
 
+
+def model_and_rest(ms: dict[str, float]) -> tuple[float, float]:
+    """CPU figures by role (any unit) -> (the model's, everything else's)."""
+    model = sum(ms.get(k, 0.0) for k in MODEL_ROLES)
+    return model, sum(ms.values()) - model
+
+
 _DUMP_LINE = re.compile(r'^Thread (\d+) \([^)]*\): "(.*)"$', re.M)
 
 
