@@ -50,8 +50,9 @@ $(SERVE_STAMP): $(SERVE_SRC)
 	$(SERVE_VENV)/bin/python -c "import importlib.util as u, sys; sys.exit('torch is in $(SERVE_VENV)' if u.find_spec('torch') else 0)"
 	touch $(SERVE_STAMP)
 
+# MALLOC_ARENA_MAX=2 as in the runtime image (docs/reliability.md, "Allocator"); a value in the environment wins.
 serve: $(SERVE_STAMP)
-	$(SERVE_VENV)/bin/grasp-serve $(SERVE_ARGS)
+	MALLOC_ARENA_MAX=$${MALLOC_ARENA_MAX:-2} $(SERVE_VENV)/bin/grasp-serve $(SERVE_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.preprocess_bench

@@ -583,7 +583,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.tracemalloc and args.mode != "soak":
         ap.error("--tracemalloc is for soak runs")
-    env = {"GRASP_MAX_QUEUE": "32", "GRASP_REQUEST_TIMEOUT_MS": "2000", **extra_env(args.env)}
+    # MALLOC_ARENA_MAX=2 as the runtime image and the Kubernetes pod run the server (docs/reliability.md, the
+    # A/B that chose it); --env MALLOC_ARENA_MAX=8 measures glibc's default on 2 cores.
+    env = {
+        "GRASP_MAX_QUEUE": "32",
+        "GRASP_REQUEST_TIMEOUT_MS": "2000",
+        "MALLOC_ARENA_MAX": "2",
+        **extra_env(args.env),
+    }
     server = Server(args.model, env, tracemalloc_frames=args.tracemalloc)
     try:
         if args.mode == "soak":
