@@ -73,13 +73,15 @@ def trained_images(card: ModelCard, repo: Path = REPO) -> set[Path] | None:
     """The (resolved) image files of the card's training data, or None when the card does not say or its
     training data is not on this machine.
 
-    The card's ``training.data.datasets`` are the final run's data specs, with paths relative to the
-    repository as the exporter writes them. Synthetic specs are skipped (rendered scenes, never test data).
+    The card's ``training.data.datasets`` (and ``mix_datasets``, the sets drawn into every batch) are the
+    final run's data specs, with paths relative to the repository as the exporter writes them. Synthetic specs
+    are skipped (rendered scenes, never test data).
     """
     data = card.training.get("data")
     specs = data.get("datasets") if isinstance(data, dict) else None
     if not specs:
         return None
+    specs = [*specs, *(data.get("mix_datasets") or [])]
     trained: set[Path] = set()
     for spec in map(str, specs):
         kind, sep, path = spec.partition(":") if ":" in spec else ("", "", spec)

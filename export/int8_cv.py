@@ -18,6 +18,7 @@ most one point with and without depth (:data:`INT8_MAX_LOSS`).
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import shlex
 import sys
@@ -37,6 +38,7 @@ from service.runtime import OnnxRuntime
 from service.settings import Settings
 from training.data.records import RGB_ONLY_SOURCES, DatasetError, GraspRecord
 from training.data.sources import parse_sources
+from training.joint_cv import git_commit
 from training.models import sha256_of
 
 INT8_MAX_LOSS = 0.01
@@ -193,6 +195,10 @@ def run(cv_dir: Path, calib_images: int = 128, method: str = "minmax", command: 
     t0 = time.perf_counter()
     head = {
         "command": command,
+        "note": f"int8 against fp32 on the folds of {cv_dir} ({report.get('model', 'one model kind')}): each fold's "
+        "int8 calibrated on its training images only, scored through the service's pipeline.",
+        "date": datetime.date.today().isoformat(),
+        "commit": git_commit(),
         "cv": str(cv_dir),
         "cv_command": report.get("command"),
         "calibration": {"images_per_fold": calib_images, "method": method, "with_and_without_depth": True},

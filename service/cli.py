@@ -25,7 +25,7 @@ from pydantic import ValidationError
 
 # Nothing here may import cv2 (service.runtime and service.server do): OpenCV's pixel cap is read from the
 # environment when it loads, so cli() sets it from the settings first and imports the server after.
-from service.settings import DEFAULT_MODEL, Settings, apply_opencv_limits
+from service.settings import DEFAULT_MODEL, Settings, apply_opencv_limits, bundled_model_names
 
 if TYPE_CHECKING:
     from service.memtrace import MemTrace
@@ -36,7 +36,12 @@ log = logging.getLogger("service.cli")
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="grasp-serve", description="Serve grasp detection over HTTP and gRPC.")
-    ap.add_argument("--model", type=Path, help=f"MODEL.onnx with MODEL.json beside it (default: {DEFAULT_MODEL})")
+    ap.add_argument(
+        "--model",
+        type=Path,
+        help="MODEL.onnx with MODEL.json beside it, or a bundled model's name: "
+        f"{', '.join(bundled_model_names())} (default: default)",
+    )
     ap.add_argument("--host", help="address to bind (default 127.0.0.1)")
     ap.add_argument("--http-port", type=int, help="HTTP port (default 8000; 0 picks a free one)")
     ap.add_argument("--grpc-port", type=int, help="gRPC port (default 50051; 0 picks a free one)")

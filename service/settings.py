@@ -16,8 +16,28 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from service.providers import parse_providers
 
+#: The bundled models: ``NAME.onnx`` with ``NAME.json`` beside it; ``--model NAME`` / ``GRASP_MODEL=NAME`` picks one.
+BUNDLED_MODELS = Path(__file__).resolve().parent / "models"
 #: The bundled default model (``default.json`` beside it).
-DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.onnx"
+DEFAULT_MODEL = BUNDLED_MODELS / "default.onnx"
+
+
+def bundled_model_names() -> list[str]:
+    """Names of the bundled models (``default`` first)."""
+    names = sorted(p.stem for p in BUNDLED_MODELS.glob("*.onnx") if p.with_suffix(".json").is_file())
+    return sorted(names, key=lambda n: n != "default")
+
+
+def resolve_model_name(value: Path) -> Path:
+    """A bare name (no folder, no suffix: ``multi-object``) is a bundled model's; anything else is a path. An
+    unknown bare name is a ``ValueError`` listing the bundled ones."""
+    text = str(value)
+    if "/" in text or value.suffix:
+        return value
+    path = BUNDLED_MODELS / f"{text}.onnx"
+    if path.is_file() or value.exists():
+        return path if path.is_file() else value
+    raise ValueError(f"no bundled model named {text!r}; bundled: {', '.join(bundled_model_names())} (or a path)")
 
 
 class Settings(BaseSettings):
@@ -26,7 +46,10 @@ class Settings(BaseSettings):
     host: str = Field(default="127.0.0.1", description="address both servers bind; 127.0.0.1 unless told otherwise")
     http_port: int = Field(default=8000, ge=0, le=65535, description="0 picks a free port")
     grpc_port: int = Field(default=50051, ge=0, le=65535, description="0 picks a free port")
-    model: Path = Field(default=DEFAULT_MODEL, description="MODEL.onnx; its card MODEL.json sits beside it")
+    model: Path = Field(
+        default=DEFAULT_MODEL,
+        description="MODEL.onnx (its card MODEL.json beside it), or a bundled model's name: default, multi-object",
+    )
 
     max_batch_size: int = Field(default=16, ge=1, description="1 turns batching off")
     max_batch_delay_ms: float = Field(
@@ -128,6 +151,11 @@ class Settings(BaseSettings):
     tracemalloc_file: Path | None = Field(
         default=None, description="JSON-lines file the tracemalloc dumps are appended to (needed with frames > 0)"
     )
+
+    @field_validator("model")
+    @classmethod
+    def _bundled_name(cls, value: Path) -> Path:
+        return resolve_model_name(value)
 
     @field_validator("providers")
     @classmethod

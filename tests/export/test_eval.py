@@ -121,9 +121,9 @@ def test_seen_in_training_counts_the_cards_training_images(
     cornell, jacquard = discover(cornell_root), discover(jacquard_root)
     card_json = path.with_suffix(".json")
 
-    def with_training(datasets: list[str] | None) -> int | None:
+    def with_training(datasets: list[str] | None, mix: list[str] | None = None) -> int | None:
         card = json.loads(card_json.read_text())
-        card["training"] = {} if datasets is None else {"data": {"datasets": datasets}}
+        card["training"] = {} if datasets is None else {"data": {"datasets": datasets, "mix_datasets": mix or []}}
         card_json.write_text(json.dumps(card))
         return grasp_eval.seen_in_training(load_card(path), cornell + jacquard, repo=grasp_eval.REPO)
 
@@ -133,6 +133,8 @@ def test_seen_in_training_counts_the_cards_training_images(
     assert with_training([f"cornell:../{rel}"]) == len(cornell)
     assert with_training([f"cornell:../{rel}", f"jacquard:{jacquard_root.resolve()}"]) == len(cornell) + len(jacquard)
     assert with_training(["synthetic:4:1", f"jacquard:{jacquard_root.resolve()}"]) == len(jacquard)
+    # --mix sets are trained on in every batch: seen as much as --data's.
+    assert with_training([f"jacquard:{jacquard_root.resolve()}"], [f"cornell:../{rel}"]) == len(cornell) + len(jacquard)
     assert with_training(None) is None  # the card does not say
     assert with_training([]) is None
     assert with_training([f"cornell:{tmp_path / 'not-here'}"]) is None  # not on this machine: unknown, not 0
