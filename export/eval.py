@@ -78,10 +78,9 @@ def trained_images(card: ModelCard, repo: Path = REPO) -> set[Path] | None:
     are skipped (rendered scenes, never test data).
     """
     data = card.training.get("data")
-    specs = data.get("datasets") if isinstance(data, dict) else None
-    if not specs:
+    if not isinstance(data, dict) or not data.get("datasets"):
         return None
-    specs = [*specs, *(data.get("mix_datasets") or [])]
+    specs = [*data["datasets"], *(data.get("mix_datasets") or [])]
     trained: set[Path] = set()
     for spec in map(str, specs):
         kind, sep, path = spec.partition(":") if ":" in spec else ("", "", spec)
