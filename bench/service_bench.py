@@ -48,6 +48,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import statistics
 import subprocess
@@ -62,6 +63,7 @@ from typing import Any
 import numpy as np
 
 from bench.minimal_pipeline import minimal
+from bench.provenance import provenance
 from bench.service_bench_harness import (
     BATCHES,
     STAGE_ORDER,
@@ -107,7 +109,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     ap.add_argument("--profile-clients", type=int, default=8)
     ap.add_argument("--skip", default="", help="comma list of sections to skip: latency,streams,batching")
     ap.add_argument("--env", action="append", default=[], help="KEY=VALUE for both servers (GRASP_...)")
-    ap.add_argument("--json", type=Path, help="write every figure here")
+    ap.add_argument("--json", type=Path, help="write every figure here (with command, note, date and commit)")
+    ap.add_argument("--note", default="", help="the result's one-sentence note (docs/results/INDEX.md)")
     ap.add_argument(
         "--baseline",
         type=Path,
@@ -604,6 +607,14 @@ def main(args: argparse.Namespace) -> int:
     result["load_after"] = os.getloadavg()[0]
     print(f"\nload average after: {os.getloadavg()[0]:.2f}")
     if args.json is not None:
+        command = shlex.join(["python", "-m", "bench.service_bench", *sys.argv[1:]])
+        note = args.note or f"service benchmark of {result['model']['name']} {result['model']['version']}"
+        # provenance's date (YYYY-MM-DD) for the index; the run's own time stays under "started".
+        result = {
+            **provenance(command, note),
+            "started": result.get("date"),
+            **{k: v for k, v in result.items() if k != "date"},
+        }
         args.json.write_text(json.dumps(result, indent=2))
         print(f"wrote {args.json}")
     return 0
