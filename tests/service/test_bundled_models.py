@@ -35,3 +35,25 @@ def test_every_bundled_model_loads_and_answers(name: str) -> None:
         # 15 categories and a class map: every grasp of a frame gets its own object's category.
         assert len(card.categories) == 15 and card.onnx.class_map_output in out
         assert out[card.onnx.class_map_output].shape[1] == 15
+
+
+def test_the_multi_object_model_names_every_grasp_of_a_whole_frame(cornell_root: Path) -> None:
+    # A real Cornell frame sent whole (roi=full) over HTTP to a real server on the bundled multi-object model.
+    import httpx
+
+    from service.runtime import OnnxRuntime
+    from testsupport.service_harness import ServerThread, server_settings
+
+    settings = server_settings(model=Path("multi-object"), max_batch_delay_ms=2)
+    rgb = next(cornell_root.rglob("pcd0100r.png")).read_bytes()
+    with ServerThread(settings, OnnxRuntime(settings.model, settings)) as srv:
+        r = httpx.post(
+            f"{srv.http_url}/v1/grasp", files={"rgb": ("rgb.png", rgb)}, data={"roi": "full", "top_k": "5"}, timeout=30
+        )
+    assert r.status_code == 200, r.text
+    body = r.json()
+    labels = set(OnnxRuntime(settings.model, settings).card.categories)
+    assert 1 <= len(body["grasps"]) <= 5
+    for g in body["grasps"]:
+        assert g["category"]["label"] in labels and 0.0 < g["category"]["score"] <= 1.0
+    assert body["categories"] and body["categories"][0]["label"] in labels
