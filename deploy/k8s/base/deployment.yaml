@@ -68,11 +68,12 @@ spec:
             # glibc malloc arenas: two measured lower and flatter RSS than the default (docs/reliability.md)
             - name: MALLOC_ARENA_MAX
               value: "2"
-          # Measured (docs/deployment.md, "Kubernetes"): RSS 355 MiB warmed on the bundled model, 463 MiB peak under load.
+          # Measured (docs/reliability.md, the 1500 s soak of 2026-12-22): RSS 374 MiB at start on the bundled model,
+          # 505 MiB peak under load, 430 MiB after it; the request is that peak plus a quarter, the limit twice it.
           resources:
             requests:
               cpu: "1"
-              memory: 512Mi
+              memory: 640Mi
             limits:
               cpu: "2"
               memory: 1Gi
