@@ -31,6 +31,7 @@ from service.card import load_card
 from service.geometry import angle_difference
 from service.preprocess import PreprocessSpec
 from tests.conftest import REPO
+from training.data.categories import CATEGORIES
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +103,7 @@ def test_card_fields(exported: Path, checkpoint: Path) -> None:
     card = load_card(exported)
     assert (card.name, card.version) == ("small", "t1")
     assert (card.backbone, card.head, card.grid) == ("efficientnet_lite0", "multigrasp", 2)
-    assert card.categories == ckpt["categories"] and len(card.categories) == 8
+    assert card.categories == ckpt["categories"] == list(CATEGORIES)  # all 15, whichever the images hold
     spec = card.spec()
     assert spec == PreprocessSpec.from_dict(ckpt["preprocess"])
     assert (spec.input_size, spec.layout, spec.channels) == (64, "rgd", 3)
@@ -114,7 +115,7 @@ def test_card_fields(exported: Path, checkpoint: Path) -> None:
     assert card.training["datasets"] == ["cornell:../shared/data/cornell"]  # relative to the repository
     assert str(REPO.parent) not in exported.with_suffix(".json").read_text()  # no path of this machine
     assert card.depth == "required"  # trained with depth on every view
-    assert card.training["config"]["num_classes"] == 8
+    assert card.training["config"]["num_classes"] == 15
     assert card.parity["fp32_vs_torch"]["ok"] is True
     assert card.parity["fp32_vs_torch"]["images"] == 32
 
@@ -136,7 +137,7 @@ def test_onnx_graph_has_dynamic_batch_and_checks(exported: Path) -> None:
     sess = make_session(exported)
     for n in (1, 3, 5):
         grasp, logits = sess.run(None, {"input": np.zeros((n, 3, 64, 64), np.float32)})
-        assert grasp.shape == (n, 7, 2, 2) and logits.shape == (n, 8)
+        assert grasp.shape == (n, 7, 2, 2) and logits.shape == (n, 15)
 
 
 def test_parity_with_torch_on_real_images(exported: Path, checkpoint: Path, jacquard_root: Path) -> None:
