@@ -260,11 +260,13 @@ def test_mix_keeps_crop_views_in_every_batch_and_their_categories(tmp_path: Path
     assert ck["data"]["mix_images"] == 24 and ck["data"]["mix_datasets"] == [f"crops[24]:{CROPS}"]
     assert ck["train"]["mix_fraction"] == 0.5 and ck["train"]["depth_dropout"] == 0.5
     # The class head knows the crops' categories too (Cornell's 8 are among cornell-crops' 15).
+    from training.data.categories import CATEGORIES
     from training.data.sources import parse_source
 
     main_cats = {r.category for r in parse_source(f"cornell[8]:{CORNELL}")}
     mix_cats = {r.category for r in parse_source(f"crops[24]:{CROPS}")}
-    assert ck["categories"] == sorted(main_cats | mix_cats) and mix_cats - main_cats
+    # (all 15, in their one order, whichever of them these images hold: training.data.categories)
+    assert ck["categories"] == list(CATEGORIES) and main_cats | mix_cats <= set(CATEGORIES) and mix_cats - main_cats
     assert ck["config"]["num_classes"] == len(ck["categories"])
     assert metrics["train_class"] > 0 and np.isfinite(metrics["train_loss"])
     model, _ = load_checkpoint(out / "last.pt")
