@@ -166,6 +166,15 @@ def _cv_runs(a: argparse.Namespace, common: list[str], init: Path) -> dict[str, 
     return {name: [*runs[name], *cv_common] for name in a.cv_runs}
 
 
+def _int8_cv(cv_dir: Path, what: str) -> None:
+    """``--int8-cv``: int8 against fp32 on the folds of the cross-validation in ``cv_dir`` -> its ``int8_cv.json``."""
+    if not (cv_dir / "cv.json").is_file():
+        raise SystemExit(f"--int8-cv needs {what}: add --cv")
+    _progress(f"stage 2: int8 against fp32 on the folds of {what} -> {cv_dir / 'int8_cv.json'}")
+    rep = int8_cv.run(cv_dir, command="make default-model --int8-cv")
+    (cv_dir / "int8_cv.json").write_text(json.dumps(rep, indent=2) + "\n")
+
+
 def _cross_validate(a: argparse.Namespace, work: Path, common: list[str], init: Path, run: Runners) -> dict[str, Any]:
     """Stage 2 (with ``--cv``, ``--int8-cv``): the reports by run name, those of earlier runs in ``work`` too."""
     cv_reports: dict[str, Any] = {}
@@ -174,13 +183,8 @@ def _cross_validate(a: argparse.Namespace, work: Path, common: list[str], init: 
             out = work / f"cv-{name}"
             _progress(f"stage 2: cross-validation {name} -> {out}")
             cv_reports[name] = run.cv([*argv, "--out", str(out)])
-    int8_cv_path = work / "cv-cornell-object" / "int8_cv.json"
     if a.int8_cv:
-        if not (work / "cv-cornell-object" / "cv.json").is_file():
-            raise SystemExit("--int8-cv needs the object-wise Cornell cross-validation: add --cv")
-        _progress(f"stage 2: int8 against fp32 on the object-wise Cornell folds -> {int8_cv_path}")
-        rep = int8_cv.run(work / "cv-cornell-object", command="make default-model --int8-cv")
-        int8_cv_path.write_text(json.dumps(rep, indent=2) + "\n")
+        _int8_cv(work / "cv-cornell-object", "the object-wise Cornell cross-validation")
     for name in CV_RUNS:  # cross-validations run earlier into the same work folder go on the card too
         f = work / f"cv-{name}" / "cv.json"
         if name not in cv_reports and f.is_file():
@@ -285,11 +289,7 @@ def _build_staged_mixed(
     elif (cv_dir / "cv.json").is_file():
         cv_reports["joint"] = json.loads((cv_dir / "cv.json").read_text())
     if a.int8_cv:
-        if not (cv_dir / "cv.json").is_file():
-            raise SystemExit("--int8-cv needs the joint cross-validation: add --cv")
-        _progress(f"stage 2: int8 against fp32 on the joint folds -> {cv_dir / 'int8_cv.json'}")
-        rep = int8_cv.run(cv_dir, command="make default-model --int8-cv")
-        (cv_dir / "int8_cv.json").write_text(json.dumps(rep, indent=2) + "\n")
+        _int8_cv(cv_dir, "the joint cross-validation")
     if a.until == "cv":
         return {"cv": {k: _cv_summary(r) for k, r in cv_reports.items()}}
     _progress("stage 3: fine-tuning on every Cornell and Jacquard image, the crops in every batch")

@@ -35,8 +35,10 @@ def resolve_model_name(value: Path) -> Path:
     if "/" in text or value.suffix:
         return value
     path = BUNDLED_MODELS / f"{text}.onnx"
-    if path.is_file() or value.exists():
-        return path if path.is_file() else value
+    if path.is_file():
+        return path
+    if value.exists():  # a local file that happens to have no suffix
+        return value
     raise ValueError(f"no bundled model named {text!r}; bundled: {', '.join(bundled_model_names())} (or a path)")
 
 
