@@ -180,9 +180,9 @@ def counts_between(before: Counts, after: Counts) -> dict[str, dict[str, int]]:
 
 def max_inflight(rate: float, timeout_s: float) -> int:
     """A cap on the load generator's requests in flight that an open loop at ``rate`` cannot reach while the server
-    answers within ``timeout_s`` (every request ends by then: answered, refused or timed out), with a margin for
-    the generator's own lag on shared cores. Past it the generator would count ``client_overflow``: a fault of
-    the harness, not of the server."""
+    answers within ``timeout_s`` (every request ends by then: answered, refused or timed out; the timeout bounds
+    the whole request), with a margin for the generator's own lag on shared cores. Past it the generator would
+    count ``client_overflow``: a fault of the harness, not of the server."""
     return max(1024, int(2 * rate * (timeout_s + 1.0)) + 64)
 
 

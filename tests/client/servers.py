@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from concurrent import futures
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +25,7 @@ from pathlib import Path
 import grpc
 import uvicorn
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, StreamingResponse
 
 from service.grpc_gen.grasp.v1 import grasp_pb2 as pb
 from service.grpc_gen.grasp.v1 import grasp_pb2_grpc as pb_grpc
@@ -86,6 +87,8 @@ class FakeBehaviour:
     max_waiting: int = 0  # >0: past this many waiting, reject at once with 503 overloaded
     status: int = 200
     error_code: str = ""
+    trickle_s: float = 0.0  # >0: the answer's body comes in chunks this far apart (each read is quick, the whole slow)
+    trickle_chunks: int = 6
     seen: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -101,13 +104,21 @@ DETECTION_BODY = {
 }
 
 
+async def _trickle(b: FakeBehaviour) -> AsyncIterator[bytes]:
+    body = json.dumps(DETECTION_BODY).encode()
+    step = -(-len(body) // b.trickle_chunks)
+    for i in range(0, len(body), step):
+        yield body[i : i + step]
+        await asyncio.sleep(b.trickle_s)
+
+
 def fake_app(b: FakeBehaviour) -> FastAPI:
     app = FastAPI()
     waiting = 0
     sem: asyncio.Semaphore | None = None  # made on first use, inside the server's event loop
 
-    @app.post("/v1/grasp")
-    async def grasp(request: Request) -> JSONResponse:
+    @app.post("/v1/grasp", response_model=None)
+    async def grasp(request: Request) -> JSONResponse | StreamingResponse:
         nonlocal waiting, sem
         await request.body()
         with b.lock:
@@ -127,6 +138,8 @@ def fake_app(b: FakeBehaviour) -> FastAPI:
                 await asyncio.sleep(b.delay_s)
         elif b.delay_s:
             await asyncio.sleep(b.delay_s)
+        if b.trickle_s:
+            return StreamingResponse(_trickle(b), media_type="application/json")
         return JSONResponse(DETECTION_BODY)
 
     return app

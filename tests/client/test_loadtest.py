@@ -152,6 +152,27 @@ def test_open_loop_on_a_slow_server_shows_overload_not_a_slower_client(tmp_path:
     assert opened["latency_ms"]["p90"] > 3 * closed["latency_ms"]["p50"]
 
 
+def test_timeout_bounds_the_whole_request_not_each_read(tmp_path: Path) -> None:
+    # Each chunk of the answer comes 0.3 s after the last: no single read waits past --timeout 0.5, but the
+    # whole answer takes about 1.8 s. httpx's own timeout is per read; the load test's is per request.
+    trickling = FakeBehaviour(trickle_s=0.3)
+    with FakeHttpServer(trickling) as srv:
+        doc = run_cli(
+            tmp_path,
+            "--target",
+            srv.url,
+            "--concurrency",
+            "2",
+            "--duration",
+            "1.5",
+            "--warmup",
+            "0",
+            "--timeout",
+            "0.5",
+        )
+    assert doc["sent"] > 0 and doc["by_status"] == {"timeout": doc["sent"]}, doc["by_status"]
+
+
 def test_sweep_writes_levels_and_png(server: ServerHandle, tmp_path: Path) -> None:
     if importlib.util.find_spec("matplotlib") is None:
         skip_or_fail("matplotlib is not installed (the train extra): the sweep's plot needs it")

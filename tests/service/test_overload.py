@@ -5,14 +5,14 @@
 (943 arrivals past its in-flight cap), so the run measured the generator; at 1.5x (78 + 19 req/s) it sent
 every arrival on time and the server still refused about 45 % of them: overloaded for real.
 
-Every request gets an answer: 200, or a refusal (HTTP 503 / gRPC
-``RESOURCE_EXHAUSTED``), or a deadline answer (504 / ``DEADLINE_EXCEEDED``);
-none is lost. Asserted on what the server did (its own counters and histograms
-from ``/metrics``), not on the load generator's view, which on 2 shared cores
-includes its own lag; a generator that overflows its in-flight cap is reported
-as a fault of the harness. The latency of the admitted ones is bounded by the
-settings (the request deadline), not by the length of the overload, and once
-the load stops the unloaded latency is back within a few seconds. Bounds come
+Every request gets an answer: 200, or a refusal (HTTP 503 / gRPC ``RESOURCE_EXHAUSTED``), or a
+deadline answer (504 / ``DEADLINE_EXCEEDED``), or, for a request whose client gave up mid-body, the
+server's 499; none is lost. Asserted on what the server did (its own counters and histograms from
+``/metrics``), not on the load generator's view, which on 2 shared cores includes its own lag; a
+generator that overflows its in-flight cap is reported as a fault of the harness (the load test's
+timeout bounds each whole request, so its in-flight count stays under ``rate x timeout``). The
+latency of the admitted ones is bounded by the settings (the request deadline), not by the length of
+the overload, and once the load stops the unloaded latency is back within a few seconds. Bounds come
 from the settings, never from absolute speed: the CPU is shared.
 """
 
@@ -67,7 +67,11 @@ def test_over_capacity_every_request_answered_and_latency_bounded(tmp_path: Path
     # under its route too (service.http_app.route_path), so "POST /v1/grasp" holds every answer to the generator.
     by_http, by_grpc = served.get("http POST /v1/grasp", {}), served.get("grpc Detect", {})
     assert "http POST unmatched" not in served, served
-    assert set(by_http) <= {"200", "503", "504"}, served
+    # 499: the generator's whole-request timeout (deadline + 3 s) ran out while the server was still reading the
+    # body, when the two share starved cores (a fresh clone on 2026-12-22 saw 3). Each one is one of the
+    # generator's own timeouts, so they are bounded by those, and they are still answers the server finished.
+    assert set(by_http) <= {"200", "499", "503", "504"}, served
+    assert by_http.get("499", 0) <= http["by_status"].get("timeout", 0), (served, http["by_status"])
     assert set(by_grpc) <= {"OK", "RESOURCE_EXHAUSTED", "DEADLINE_EXCEEDED"}, served
     # Overloaded for real (otherwise the test proves nothing), and still serving.
     assert by_http.get("503", 0) + by_grpc.get("RESOURCE_EXHAUSTED", 0) > 0, served

@@ -42,11 +42,17 @@ class HttpSender:
         max_conn = cfg.concurrency if cfg.mode == "closed" else max(cfg.concurrency, cfg.max_inflight)
         limits = httpx.Limits(max_connections=max_conn, max_keepalive_connections=max_conn)
         self.client = httpx.AsyncClient(base_url=cfg.target, limits=limits, timeout=httpx.Timeout(cfg.timeout_s))
+        self.timeout_s = cfg.timeout_s
 
     async def request(self, worker: int, i: int) -> str:
         body, ctype = self.bodies[i % len(self.bodies)]
         try:
-            resp = await self.client.post(GRASP_PATH, content=body, headers={"content-type": ctype})
+            # httpx's timeout bounds each phase (pool, connect, write, read) on its own, so one request could
+            # take several times --timeout; the deadline is the whole request's, like the gRPC senders'.
+            async with asyncio.timeout(self.timeout_s):
+                resp = await self.client.post(GRASP_PATH, content=body, headers={"content-type": ctype})
+        except TimeoutError:
+            return "timeout"
         except httpx.HTTPError as exc:
             return _http_status_of(exc)
         return str(resp.status_code)
