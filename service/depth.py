@@ -98,9 +98,13 @@ class StoredDepth:
         """``values`` (default: all of them) in float32 metres, invalid pixels 0: :func:`as_depth`'s output."""
         v = self.values if values is None else values
         # Values past float32's range become inf and then 0 (invalid) in clean_depth: no warning needed for that.
+        # The same values as clean_depth(v.astype(np.float32) * scale), in the one new array: x * 1 is x.
         with np.errstate(over="ignore", invalid="ignore"):
-            d = v.astype(np.float32) * np.float32(self.scale)
-        return clean_depth(d)
+            d = v.astype(np.float32)
+            if self.scale != 1.0:
+                d *= np.float32(self.scale)
+        d[~((d > 0) & (d < np.inf))] = 0.0
+        return d
 
     def any_valid(self) -> bool:
         """``self.metres().any()``, without converting the image where the stored values tell."""

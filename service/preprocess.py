@@ -229,6 +229,19 @@ def _quadric_terms(u: npt.NDArray[np.float64], v: npt.NDArray[np.float64]) -> np
     return t
 
 
+@functools.lru_cache(maxsize=8)
+def _grid_terms(h: int, w: int) -> npt.NDArray[np.float64]:
+    """:func:`_quadric_terms` of every point of the fitting grid of an ``(h, w)`` crop, row by row (read-only)."""
+    # np.nonzero's order (row by row) and arithmetic (integer index times the step in crop sides)
+    k = _TABLE_STEP * (1.0 / max(h, w))
+    rows, cols = len(range(0, h, _TABLE_STEP)), len(range(0, w, _TABLE_STEP))
+    us = np.tile(np.arange(cols), rows) * np.float64(k)
+    vs = np.repeat(np.arange(rows), cols) * np.float64(k)
+    at = _quadric_terms(us, vs)
+    at.setflags(write=False)
+    return at
+
+
 def height_above_table(depth: npt.NDArray[np.float32]) -> F32 | None:
     """Metres toward the camera from the dominant smooth surface of the valid pixels (the table).
 
@@ -240,14 +253,18 @@ def height_above_table(depth: npt.NDArray[np.float32]) -> F32 | None:
     h, w = depth.shape
     sub = depth[::_TABLE_STEP, ::_TABLE_STEP]
     m = sub > 0
-    if int(m.sum()) < 6:
-        return None
-    vs, us = np.nonzero(m)
     # Coordinates in units of the crop side keep the normal equations well conditioned.
     scale = 1.0 / max(h, w)
-    at = _quadric_terms(us * (_TABLE_STEP * scale), vs * (_TABLE_STEP * scale))  # (6, n)
+    if m.all():  # no hole on the grid (every Cornell crop): the terms of the whole grid, made once
+        at = _grid_terms(h, w)
+        z = sub.astype(np.float64).ravel()
+    else:
+        if int(m.sum()) < 6:
+            return None
+        vs, us = np.nonzero(m)
+        at = _quadric_terms(us * (_TABLE_STEP * scale), vs * (_TABLE_STEP * scale))  # (6, n)
+        z = sub[m].astype(np.float64)
     a = at.T
-    z = sub[m].astype(np.float64)
     keep = np.ones(z.size, dtype=bool)
     kth = int(_TABLE_KEEP * (z.size - 1))
     coef = np.zeros(6)
@@ -319,23 +336,31 @@ def height_to_u8(depth: npt.NDArray[np.float32], top_percentile: float = 99.5) -
     if height is None:
         return depth_to_u8(depth)
     valid = depth > 0
-    heights = height[valid]
+    # Without holes (every Cornell crop) the valid heights are all of them, in the same order: no gathers.
+    all_valid = bool(valid.all())
+    heights = height.ravel() if all_valid else height[valid]
     noise = 1.4826 * float(_median(np.abs(heights[::4])))
 
     def top_of(vals: npt.NDArray[np.float32]) -> float:
         sample = vals[::4] if vals.size >= 256 else vals
         return max(float(_percentile(sample, top_percentile)), 6.0 * noise, 1e-6)
 
-    height[~valid] = 0.0
-    height[_scenery(height > 0.2 * top_of(heights))] = 0.0
+    top = top_of(heights)  # before the next line: heights may be a view of height
+    if not all_valid:
+        height[~valid] = 0.0
+    height[_scenery(height > 0.2 * top)] = 0.0
     # A sensor's speckle (Kinect: a few mm) would be spread into texture the objects do not have.
     height = np.asarray(cv2.medianBlur(height, 5), dtype=np.float32)
     height[height < _NOISE_FLOOR * noise] = 0.0
-    vals = height[valid]
-    top = top_of(vals)
+    top = top_of(height.ravel() if all_valid else height[valid])
     # Over the whole crop, then invalid pixels zeroed: cheaper than a gather and a scatter of the valid ones.
-    out = (1.0 + np.clip(height, 0.0, top) * (254.0 / top)).astype(np.uint8)
-    out[~valid] = 0
+    # In place, float32 throughout (top is a Python float): the values of 1 + clip(height, 0, top) * (254 / top).
+    np.clip(height, 0.0, top, out=height)
+    height *= 254.0 / top
+    height += 1.0
+    out = height.astype(np.uint8)
+    if not all_valid:
+        out[~valid] = 0
     return out
 
 
@@ -365,6 +390,14 @@ def crop_rgb(rgb: U8, box: CropBox, spec: PreprocessSpec) -> U8:
     """:func:`crop_resize`'s colour channels alone: ``(H, W, 3)`` uint8 -> ``(S, S, 3)`` uint8, area-averaged."""
     sl = (slice(box.y0, box.y0 + box.side), slice(box.x0, box.x0 + box.side))
     size = (spec.input_size, spec.input_size)
+    if box.side > spec.input_size and box.side % spec.input_size:
+        # A shrink by a non-integer factor: OpenCV's area resize sums in float32 for uint8 as for float32
+        # pixels (the same template), then rounds; on float32 pixels it runs in 0.8x the time, conversions
+        # included. Integer factors and enlargements take uint8-only paths (integer sums, fixed point) and
+        # stay there. Bit for bit the same pixels (tests/service/test_preprocess_exact.py).
+        crop = np.empty((box.side, box.side, rgb.shape[2]), dtype=np.float32)
+        np.copyto(crop, rgb[sl], casting="unsafe")
+        return np.asarray(cv2.convertScaleAbs(cv2.resize(crop, size, interpolation=cv2.INTER_AREA)), dtype=np.uint8)
     return np.asarray(cv2.resize(rgb[sl], size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
 
 
@@ -407,4 +440,14 @@ def normalize(images: U8, spec: PreprocessSpec) -> F32:
 def preprocess(rgb: U8, depth: F32 | StoredDepth, spec: PreprocessSpec) -> tuple[F32, CropBox]:
     """Decoded RGB-D -> network input ``(C, S, S)`` float32 and the crop that maps results back."""
     box = center_crop_box(rgb.shape[0], rgb.shape[1], spec)
-    return normalize(crop_resize(rgb, depth, box, spec), spec), box
+    if rgb.shape[:2] != depth.shape[:2]:
+        raise ImageDecodeError(f"rgb is {rgb.shape[1]}x{rgb.shape[0]} but depth is {depth.shape[1]}x{depth.shape[0]}")
+    # normalize(crop_resize(...)) without the combined uint8 image: each plane goes through its table as it is.
+    planes = [*cv2.split(crop_rgb(rgb, box, spec)), crop_depth_u8(depth, box, spec)]
+    if spec.layout == "rgd":
+        planes[2] = planes.pop()
+    lut = _lut(spec)
+    out = np.empty((spec.channels, spec.input_size, spec.input_size), dtype=np.float32)
+    for c, plane in enumerate(planes):
+        cv2.LUT(plane, lut[c], dst=out[c])
+    return out, box

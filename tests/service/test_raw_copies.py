@@ -54,6 +54,9 @@ def test_raw_frame_to_network_input_copies_each_image_once(cornell_root: Path) -
     # Validation keeps them as they are: no copy.
     assert np.shares_memory(rgb_a, rgb_in) and np.shares_memory(depth_s.values, depth_in)
     assert np.array_equal(x, pp.preprocess(rgb, mm.astype(np.float32) * np.float32(0.001), spec)[0])
-    # Beyond the two field reads and the network input, less than one more depth image's worth of memory
+    # Beyond the two field reads, the network input and the float32 colour crop that crop_rgb resizes (its
+    # fastest exact path, freed before the depth is read), less than one more depth image's worth of memory
     # was ever held at once: a second copy of either image would not fit.
-    assert peak < rgb.nbytes + mm.nbytes + x.nbytes + mm.nbytes, peak
+    box = pp.center_crop_box(rgb.shape[0], rgb.shape[1], spec)
+    crop_f32 = box.side * box.side * 3 * 4
+    assert peak < rgb.nbytes + mm.nbytes + x.nbytes + crop_f32 + mm.nbytes, peak
