@@ -100,6 +100,15 @@ _FLAGS: tuple[tuple[str, dict[str, Any]], ...] = (
             "help": "probability a view with depth loses it around a grasp",
         },
     ),
+    (
+        "--view-size",
+        {
+            "type": int,
+            "default": _TRAIN.view_size,
+            "help": "side of the RGB-D training views in network px at the serving scale, a multiple of 32 up to "
+            "1.5x the input size (0: the input size); wider views show a whole frame's surroundings (dense head)",
+        },
+    ),
     # mixed batches (training.mixing): no forgetting of the crops while fine-tuning on RGB-D
     (
         "--mix",

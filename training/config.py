@@ -61,6 +61,10 @@ class TrainConfig:
     # Mixed batches (training.mixing): every batch draws mix_fraction of its views from these sources.
     mix: list[str] = field(default_factory=list)
     mix_fraction: float = 0.5
+    # Side (network px) of the RGB-D training views, at the serving scale (0: the model's input size). Wider
+    # views show what a whole frame shows around the object (the table's edges, the floor, other things), which
+    # the default crop never does; the crops (already views) and validation stay at the input size.
+    view_size: int = 0
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
@@ -79,6 +83,8 @@ class TrainConfig:
             from training.mixing import mix_per_batch
 
             mix_per_batch(self.batch_size, self.mix_fraction)  # raises, saying why, where a batch cannot mix
+        if self.view_size < 0 or self.view_size % 32:
+            raise ValueError(f"view_size must be 0 or a multiple of 32 (the encoder's stride), got {self.view_size}")
         for name in ("depth_dropout", "depth_cutout"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} is a probability: between 0 and 1, got {getattr(self, name)}")

@@ -48,8 +48,16 @@ def _owners(
     return p, k, g[k, np.arange(g.shape[1])]
 
 
-def dense_targets(corners: Sequence[npt.ArrayLike], input_size: int, map_size: int) -> npt.NDArray[np.float32]:
-    """List of ``(M_i, 4, 2)`` corners in network pixels -> ``(N, 6, map_size, map_size)`` float32 targets."""
+def dense_targets(
+    corners: Sequence[npt.ArrayLike], input_size: int, map_size: int, size_unit: int | None = None
+) -> npt.NDArray[np.float32]:
+    """List of ``(M_i, 4, 2)`` corners in network pixels -> ``(N, 6, map_size, map_size)`` float32 targets.
+
+    ``input_size``: the views' side (``map_size`` map pixels span it); sizes are fractions of ``size_unit``
+    (default ``input_size``): the model's own input side, also for views wider than it (``--view-size``),
+    as the service reads sizes at any region's size.
+    """
+    unit = float(size_unit or input_size)
     out = np.zeros((len(corners), TARGET_CHANNELS, map_size, map_size), np.float32)
     for b, c in enumerate(corners):
         c = np.asarray(c, dtype=np.float64).reshape(-1, 4, 2)
@@ -62,8 +70,8 @@ def dense_targets(corners: Sequence[npt.ArrayLike], input_size: int, map_size: i
                 q,
                 np.cos(2 * t),
                 np.sin(2 * t),
-                np.log(np.maximum(p[k, 4], 1.0) / input_size),
-                np.log(np.maximum(p[k, 3], 1.0) / input_size),
+                np.log(np.maximum(p[k, 4], 1.0) / unit),
+                np.log(np.maximum(p[k, 3], 1.0) / unit),
                 (q > MASK_QUALITY).astype(np.float64),
             ]
         )

@@ -238,7 +238,8 @@ def pretrain_fold(
     base = jcfg.cv.train
     if not rgb_train:
         raise SystemExit("--joint-pretrain-epochs needs an RGB-only --data set (crops) to pretrain on")
-    stage = dataclasses.replace(base, plot=False, validate="last", views=1, mix=[], depth_dropout=0.0)
+    # As make default-model's stages before the fine-tuning: one view at the input size, no depth dropout.
+    stage = dataclasses.replace(base, plot=False, validate="last", views=1, mix=[], depth_dropout=0.0, view_size=0)
     pre = out / "pretrain"
     if completed_epochs(pre / "last.pt") < jcfg.pretrain_epochs:
         fit(mcfg, dataclasses.replace(stage, out=str(pre), epochs=jcfg.pretrain_epochs), rgb_train, [], categories)

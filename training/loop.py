@@ -45,7 +45,7 @@ from training.mixing import MixedBatches, mixed_loader
 from training.models import GraspNet, ModelConfig, build_model, read_checkpoint, save_checkpoint
 from training.optim import freeze, make_optimizer, make_scheduler, set_threads
 from training.precision import autocast, freeze_encoder_blocks, keep_frozen_eval
-from training.views import Batch, GraspViews, collate, load_samples
+from training.views import Batch, GraspViews, collate, collate_sizes, load_samples
 
 
 class NonFiniteLossError(RuntimeError):
@@ -65,7 +65,7 @@ def check_finite(loss: torch.Tensor, where: str, world: World | None = None) -> 
 
 def train_one_epoch(
     module: nn.Module,
-    batches: Iterable[Batch],
+    batches: Iterable[Batch | list[Batch]],
     optimizer: torch.optim.Optimizer,
     head: str,
     input_size: int,
@@ -91,18 +91,31 @@ def train_one_epoch(
         frozen.eval()
     sums: dict[str, float] = {}
     n_seen, t0 = 0, time.perf_counter()
-    for step, b in enumerate(batches):
-        x = b.x.contiguous(memory_format=torch.channels_last) if channels_last and b.x.ndim == 4 else b.x
-        with autocast(precision):
-            out = module(x)
-        loss, parts = grasp_loss(head, out, b.gt, b.count, b.labels, input_size, weights, generator)
+    for step, item in enumerate(batches):
+        # A list: one batch per view size (wide frame views beside crop views, training.views.collate_sizes),
+        # each run on its own and weighted by its share of the step's views; sizes count in each one's own px.
+        groups = item if isinstance(item, list) else [item]
+        n = sum(g.x.shape[0] for g in groups)
+        loss = torch.zeros(())
+        parts: dict[str, float] = {}
+        for g in groups:
+            x = g.x.contiguous(memory_format=torch.channels_last) if channels_last and g.x.ndim == 4 else g.x
+            with autocast(precision):
+                out = module(x)
+            side = int(g.x.shape[-1]) if isinstance(item, list) else input_size
+            g_loss, g_parts = grasp_loss(
+                head, out, g.gt, g.count, g.labels, side, weights, generator, size_unit=input_size
+            )
+            share = g.x.shape[0] / n
+            loss = loss + share * g_loss
+            for k, v in g_parts.items():
+                parts[k] = parts.get(k, 0.0) + share * v
         check_finite(loss, f"epoch {epoch}, step {step}", world)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         if scheduler is not None:
             scheduler.step()
-        n = b.x.shape[0]
         n_seen += n
         for k, v in parts.items():
             sums[k] = sums.get(k, 0.0) + v * n
@@ -224,16 +237,18 @@ def _epoch_loader(
     shard: int,
     cfg: TrainConfig,
     epoch: int,
-) -> Iterable[Batch]:
-    """One epoch's batches: mixed with the ``--mix`` views, or this rank's shard (``order``) or a shuffle."""
+) -> Iterable[Batch | list[Batch]]:
+    """One epoch's batches: mixed with the ``--mix`` views, or this rank's shard (``order``) or a shuffle;
+    with ``--view-size``, each a list of one batch per view size (:func:`training.views.collate_sizes`)."""
+    collate_fn = collate_sizes if cfg.view_size else collate
     if mix is not None:
-        return mixed_loader(train_ds, mix[0], mix[1], epoch, collate, cfg.workers)
+        return mixed_loader(train_ds, mix[0], mix[1], epoch, collate_fn, cfg.workers)
     return DataLoader(
         train_ds,
         batch_size=cfg.batch_size,
         shuffle=order is None,
         sampler=order,
-        collate_fn=collate,
+        collate_fn=collate_fn,
         num_workers=cfg.workers,
         generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch),
         drop_last=shard > cfg.batch_size,
@@ -259,6 +274,8 @@ def fit(
     ``DistributedDataParallel`` on its own shard of the views; rank 0 alone validates and writes the files, and
     broadcasts the epoch's metrics (with the best-checkpoint decision) to the others.
     """
+    if cfg.view_size and model_cfg.head != "dense":
+        raise ValueError(f"--view-size {cfg.view_size}: only the dense head trains on views wider than its input")
     world = current()
     set_threads(cfg.threads, world)
     torch.manual_seed(cfg.seed if cfg.init_seed is None else cfg.init_seed)
@@ -268,7 +285,14 @@ def fit(
     model = _start_model(model_cfg, cfg, resume, categories)
     progress = cfg.progress and world.is_main
     train_ds = GraspViews(
-        load_samples(train_records, progress), spec, categories, True, cfg.views, cfg.seed, cfg.augment
+        load_samples(train_records, progress),
+        spec,
+        categories,
+        True,
+        cfg.views,
+        cfg.seed,
+        cfg.augment,
+        view_size=cfg.view_size,
     )
     val_ds = GraspViews(load_samples(val_records, progress), spec, categories, False, depth=cfg.val_depth)
     sampler: DistributedSampler[int] | None = None

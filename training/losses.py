@@ -207,10 +207,17 @@ def grasp_loss(
     input_size: int,
     weights: LossWeights | None = None,
     generator: torch.Generator | None = None,
+    size_unit: int | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """The training loss of any head: ``(total, {term: value})``."""
+    """The training loss of any head: ``(total, {term: value})``.
+
+    ``input_size``: the views' side in network px; ``size_unit``: the model's input side where the views are
+    wider (``--view-size``, dense head only), the unit of the dense head's sizes.
+    """
     w = weights or LossWeights()
     parts: dict[str, float] = {}
+    if size_unit not in (None, input_size) and head != "dense":
+        raise ValueError(f"views of {input_size} px on a model of {size_unit}: only the dense head runs at any size")
     if head == "direct":
         total = w.coords * direct_loss(out["grasp"], gt.to(out["grasp"].dtype), count, input_size, generator)
         parts["grasp"] = float(total.detach())
@@ -219,7 +226,7 @@ def grasp_loss(
         parts.update({k: float(v) for k, v in mg.items()})
     elif head == "dense":
         raw = out["dense_raw"]
-        targets = torch.from_numpy(dense_targets(params_list(gt, count), input_size, raw.shape[-1]))
+        targets = torch.from_numpy(dense_targets(params_list(gt, count), input_size, raw.shape[-1], size_unit))
         total, dn = dense_loss(raw, targets, w)
         parts.update({k: float(v) for k, v in dn.items()})
     else:

@@ -2,11 +2,13 @@
 
 :class:`GraspViews` turns :class:`~training.data.records.Sample` s into ``(x, corners, label)``
 items (augmented for training, the test-time crop otherwise); :func:`collate` pads their grasps
-into a :class:`Batch`. :func:`load_samples` decodes every image once, so epochs never decode again.
+into a :class:`Batch`, and :func:`collate_sizes` into one batch per view size (wide RGB-D views beside crop
+views, ``--view-size``). :func:`load_samples` decodes every image once, so epochs never decode again.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -18,7 +20,22 @@ from torch.utils.data import Dataset
 from service.geometry import corners_to_params
 from service.preprocess import PreprocessSpec, normalize
 from training.data.augment import AugmentConfig, augment, test_view
-from training.data.records import GraspRecord, Sample, load_sample
+from training.data.records import RGB_ONLY_SOURCES, GraspRecord, Sample, load_sample
+
+
+def wide_spec(spec: PreprocessSpec, view_size: int) -> PreprocessSpec:
+    """``spec`` for views of ``view_size`` network px at the same scale: the crop grows with the output side.
+
+    Raises :class:`ValueError` where the crop would pass the image's short side (``crop_fraction`` over 1).
+    """
+    fraction = spec.crop_fraction * view_size / spec.input_size
+    if not 0 < fraction <= 1:
+        most = int(spec.input_size / spec.crop_fraction) // 32 * 32
+        raise ValueError(
+            f"a view of {view_size} px at the serving scale needs {fraction:.2f} of the image's short side; "
+            f"at most {most} px for this model (input {spec.input_size}, crop fraction {spec.crop_fraction:.3f})"
+        )
+    return dataclasses.replace(spec, input_size=view_size, crop_fraction=fraction)
 
 
 def categories_of(records: Iterable[GraspRecord]) -> list[str]:
@@ -46,8 +63,11 @@ class GraspViews(Dataset):
         seed: int = 0,
         augment_cfg: AugmentConfig | None = None,
         depth: bool = True,
+        view_size: int = 0,
     ) -> None:
         self.samples = list(samples)
+        # Training views of the frames (not the crops, already views at the input size) at view_size.
+        self.wide = wide_spec(spec, view_size) if train and view_size and view_size != spec.input_size else None
         self.depth = depth
         self.spec = spec
         self.index = {c: i for i, c in enumerate(categories)}
@@ -65,7 +85,8 @@ class GraspViews(Dataset):
         s = self.samples[i % len(self.samples)]
         if self.train:
             rng = np.random.default_rng([self.seed, self.epoch, i])
-            img, corners = augment(s, rng, self.spec, self.augment_cfg)
+            spec = self.wide if self.wide is not None and s.record.source not in RGB_ONLY_SOURCES else self.spec
+            img, corners = augment(s, rng, spec, self.augment_cfg)
         else:
             img, corners = test_view(s, self.spec, depth=self.depth)
         cat = s.record.category
@@ -99,6 +120,14 @@ def collate(items: Sequence[tuple[Any, np.ndarray, int]]) -> Batch:
     count = torch.tensor([len(c) for c in corners], dtype=torch.long)
     labels = torch.tensor([lab for _, _, lab in items], dtype=torch.long)
     return Batch(torch.stack(xs), corners, gt, count, labels)
+
+
+def collate_sizes(items: Sequence[tuple[Any, np.ndarray, int]]) -> list[Batch]:
+    """:func:`collate` of each view size's items (in order of first appearance): one batch per size."""
+    by_size: dict[tuple[int, ...], list[tuple[Any, np.ndarray, int]]] = {}
+    for item in items:
+        by_size.setdefault(tuple(np.shape(item[0])), []).append(item)
+    return [collate(group) for group in by_size.values()]
 
 
 def load_samples(records: Sequence[GraspRecord], progress: bool = False) -> list[Sample]:
