@@ -484,10 +484,21 @@ def get_args_parser() -> argparse.ArgumentParser:
         "--soup", type=int, default=1, help="fine-tune N times (seeds 0..N-1) and average the weights (a model soup)"
     )
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--print-cv-args",
+        action="store_true",
+        help="print the joint cross-validation's grasp-cv arguments of --recipe staged-mixed (one per line; no "
+        "--out) and stop: scripts/joint_finetune_variant.sh runs variants of it",
+    )
     return p
 
 
 def main(args: argparse.Namespace) -> dict[str, Any]:
+    if args.print_cv_args:
+        common = recipe_args(args) + (["--no-progress"] if args.no_progress else [])
+        cv_args = _joint_cv_args(args, common)
+        print("\n".join(cv_args))
+        return {"cv_args": cv_args}
     return build(args)
 
 

@@ -33,6 +33,7 @@ from service.preprocess import PreprocessSpec
 from training.data.categories import CATEGORIES
 from training.data.crops import find_crops
 from training.data.records import GraspRecord, load_sample
+from training.data.sources import evenly_spread
 from training.data.splits import object_blocks
 from training.intervals import format_ci, majority_baseline, score
 from training.joint_cv import git_commit
@@ -89,10 +90,10 @@ def probe_folds(feats: torch.Tensor, labels: torch.Tensor, folds: np.ndarray, we
     x = (feats - feats.mean(0)) / (feats.std(0) + 1e-6)
     hits = np.zeros(len(labels), dtype=bool)
     for k in np.unique(folds):
-        train, test = folds != k, folds == k
-        linear = fit_linear(x[torch.from_numpy(train)], labels[torch.from_numpy(train)], weight_decay)
+        train, test = torch.from_numpy(folds != k), folds == k
+        linear = fit_linear(x[train], labels[train], weight_decay)
         with torch.no_grad():
-            hits[test] = (linear(x[torch.from_numpy(test)]).argmax(1) == labels[torch.from_numpy(test)]).numpy()
+            hits[test] = (linear(x[test]).argmax(1) == labels[test]).numpy()
     return hits
 
 
@@ -119,9 +120,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     if args.threads:
         torch.set_num_threads(args.threads)
     records = [r for r in find_crops(args.crops) if r.category]
-    if args.limit and args.limit < len(records):
-        step = len(records) / args.limit
-        records = [records[int(i * step)] for i in range(args.limit)]
+    if args.limit:
+        records = evenly_spread(records, args.limit)
     if not records:
         raise SystemExit(f"{args.crops}: no view with a category (objects.csv)")
     folds = object_blocks(records, args.folds)

@@ -6,6 +6,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 
 def test_the_depth_warm_up_stage_is_a_valid_grasp_train_run(tmp_path: Path) -> None:
     from export.default_model import get_args_parser as recipe_parser
@@ -103,3 +105,21 @@ def test_the_staged_mixed_recipe_cross_validates_the_stages_it_trains(tmp_path: 
     assert final.classify and c.joint_mix == final.mix_fraction == 0.5
     for key in ("epochs", "views", "depth_dropout", "depth_mode", "lr", "batch_size", "freeze_blocks", "backbone"):
         assert getattr(c, key) == getattr(final, key), key
+
+
+def test_print_cv_args_prints_what_the_recipe_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # scripts/joint_finetune_variant.sh runs variants of exactly the joint CV that --cv runs.
+    from export.default_model import Runners, build, main
+    from export.default_model import get_args_parser as recipe_parser
+
+    ran: list[list[str]] = []
+
+    def cv(argv: list[str]) -> dict[str, Any]:
+        ran.append(argv)
+        return {"protocol": "joint", "results": {}}
+
+    argv = ["--work", str(tmp_path), "--data", "DATA", "--no-progress"]
+    build(recipe_parser().parse_args([*argv, "--cv", "--until", "cv"]), Runners(train=lambda o, a, e: o, cv=cv))
+    printed = main(recipe_parser().parse_args([*argv, "--print-cv-args"]))["cv_args"]
+    assert capsys.readouterr().out.splitlines() == printed
+    assert ran == [[*printed, "--out", str(tmp_path / "cv-joint")]]
