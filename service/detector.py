@@ -309,7 +309,7 @@ class Detector:
             rgb_a, depth_a = decode_stored(rgb, depth, opts.depth_scale, self.settings.max_image_pixels)
             t1 = time.perf_counter()
             box = region_box(opts.roi, rgb_a.shape[0], rgb_a.shape[1], rt.spec, self.settings.max_image_pixels)
-            tensor = region_input(rgb_a, depth_a, box, rt.spec)
+            tensor, box = region_input(rgb_a, depth_a, box, rt.spec)
         elif depth is not None and self._depth_pool is not None and self._upstream < self._workers:
             tensor, box, rgb_a, depth_a, t1 = self._prepare_split(rgb, depth, opts.depth_scale, rt.spec)
         else:

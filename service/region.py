@@ -14,12 +14,14 @@ one with a message that says why) and build the network input (:func:`region_inp
 
 from __future__ import annotations
 
+import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 from service.arrays import F32, U8
 from service.depth import StoredDepth
@@ -151,6 +153,9 @@ class RegionBox:
     out_h: int
     pad_w: int
     pad_h: int
+    #: ``(out_h, out_w)`` network pixels where something stands above the table (:func:`region_input`, ``table``
+    #: depth only): the read-out ranks grasps with nothing raised near them last (:mod:`service.region_readout`)
+    raised: npt.NDArray[np.bool_] | None = field(default=None, compare=False, repr=False)
 
     @property
     def sx(self) -> float:
@@ -206,11 +211,50 @@ def region_box(roi: Roi, height: int, width: int, spec: PreprocessSpec, max_pixe
     return RegionBox(x0, y0, w, h, out_w, out_h, pad_w, pad_h)
 
 
-def region_input(rgb: U8, depth: F32 | StoredDepth, box: RegionBox, spec: PreprocessSpec) -> F32:
-    """The region of a decoded RGB-D pair -> network input ``(C, pad_h, pad_w)`` float32.
+def _tile_origins(n: int, tile: int) -> list[int]:
+    """Starts of tiles of side ``tile`` covering ``[0, n)``: side by side from 0, the last one ending at ``n``."""
+    if n <= tile:
+        return [0]
+    return [*range(0, n - tile, tile), n - tile]
+
+
+def _nearest_centre_spans(origins: list[int], tile: int, n: int) -> list[tuple[int, int]]:
+    """For each tile, the span of ``[0, n)`` nearer its centre than any other tile's."""
+    centres = [o + tile / 2 for o in origins]
+    bounds = [0, *(round((a + b) / 2) for a, b in itertools.pairwise(centres)), n]
+    return list(itertools.pairwise(bounds))
+
+
+def table_heights_u8(depth: F32, tile: int) -> U8:
+    """``(h, w)`` metres -> uint8 heights above the table (:func:`service.preprocess.height_to_u8`), tile by tile.
+
+    The tiles are the default crop's network size (``tile = input_size``), so that every part of a region is
+    encoded as the model saw its training crops; each pixel takes the value of the tile whose centre is nearest.
+    A single fit over a whole frame bends towards the floor and the scenery around the table, and its noise
+    estimate grows with them until a small object falls under the noise floor: on the off-centre development
+    frames the objects vanished from the depth plane (docs/accuracy.md). A region no larger than ``tile`` is one
+    tile: exactly the default crop's encoding.
+    """
+    h, w = depth.shape
+    th, tw = min(tile, h), min(tile, w)
+    ys, xs = _tile_origins(h, th), _tile_origins(w, tw)
+    if len(ys) == 1 and len(xs) == 1:
+        return height_to_u8(depth)
+    out = np.empty((h, w), np.uint8)
+    for y0, (a0, a1) in zip(ys, _nearest_centre_spans(ys, th, h), strict=True):
+        for x0, (b0, b1) in zip(xs, _nearest_centre_spans(xs, tw, w), strict=True):
+            part = height_to_u8(np.ascontiguousarray(depth[y0 : y0 + th, x0 : x0 + tw]))
+            out[a0:a1, b0:b1] = part[a0 - y0 : a1 - y0, b0 - x0 : b1 - x0]
+    return out
+
+
+def region_input(rgb: U8, depth: F32 | StoredDepth, box: RegionBox, spec: PreprocessSpec) -> tuple[F32, RegionBox]:
+    """The region of a decoded RGB-D pair -> network input ``(C, pad_h, pad_w)`` float32, and ``box`` with its
+    ``raised`` pixels (``table`` depth: where the height plane is above the table's level; else ``None``).
 
     As :func:`service.preprocess.crop_resize` does for the default crop: colour area-averaged, depth picked by
-    nearest neighbour (holes stay holes) and spread over ``1..255`` inside the region, then normalised. The
+    nearest neighbour (holes stay holes) and encoded in tiles of the default crop's size (``table``,
+    :func:`table_heights_u8`) or spread over ``1..255`` inside the region (``range``), then normalised. The
     padding is 0 after normalisation (the channel means), as the convolutions' own zero padding sees.
     """
     if rgb.shape[:2] != depth.shape[:2]:
@@ -223,10 +267,15 @@ def region_input(rgb: U8, depth: F32 | StoredDepth, box: RegionBox, spec: Prepro
     if picked.ndim == 1:  # cv2 drops a 1-pixel axis
         picked = picked.reshape(box.out_h, box.out_w)
     depth_c = depth.metres(picked) if isinstance(depth, StoredDepth) else np.asarray(picked, dtype=np.float32)
-    d8 = height_to_u8(depth_c) if spec.depth_mode == "table" else depth_to_u8(depth_c, spec.depth_percentiles)
+    raised = None
+    if spec.depth_mode == "table":
+        d8 = table_heights_u8(depth_c, spec.input_size)
+        raised = d8 > 1  # 1 is the table's level (and below), 0 no depth
+    else:
+        d8 = depth_to_u8(depth_c, spec.depth_percentiles)
     if rgb_c.ndim == 2:
         rgb_c = rgb_c.reshape(box.out_h, box.out_w, 3)
     x = normalize(combine_channels(rgb_c, d8, spec), spec)
     out = np.zeros((spec.channels, box.pad_h, box.pad_w), np.float32)
     out[:, : box.out_h, : box.out_w] = x
-    return out
+    return out, replace(box, raised=raised)

@@ -91,6 +91,32 @@ def pooled_categories(class_map: npt.ArrayLike, quality: npt.ArrayLike, labels: 
     return [(labels[i], float(pooled[i])) for i in order]
 
 
+def supported_cells(raised: npt.NDArray[np.bool_], stride: int, shape: tuple[int, int]) -> npt.NDArray[np.bool_]:
+    """``(H, W)`` raised network pixels -> ``(Hm, Wm)`` map cells (``stride`` pixels a side) with a raised pixel
+    in them or in one of their eight neighbours."""
+    hm, wm = shape
+    grid = np.zeros((hm * stride, wm * stride), bool)
+    h, w = min(raised.shape[0], grid.shape[0]), min(raised.shape[1], grid.shape[1])
+    grid[:h, :w] = raised[:h, :w]
+    cells = np.asarray(grid.reshape(hm, stride, wm, stride).any(axis=(1, 3)), np.uint8)
+    return np.asarray(cv2.dilate(cells, np.ones((3, 3), np.uint8)) > 0)
+
+
+def rank_raised_first(maps: npt.ArrayLike, raised: npt.NDArray[np.bool_], stride: int) -> FloatArray:
+    """Dense maps ``(5, Hm, Wm)`` -> a copy whose quality is 0 in the cells with nothing raised near them
+    (:func:`supported_cells`), unless nothing is raised anywhere (then unchanged: an object too flat for the
+    depth to show, or no depth).
+
+    Why: over a whole frame the model's quality is 0.2 to 0.4 on the floor, box corners and the table's edge,
+    above many an unseen object's; on a table, what can be grasped stands above it (docs/accuracy.md).
+    """
+    g = np.array(maps, dtype=np.float64)
+    ok = supported_cells(raised, stride, (g.shape[1], g.shape[2]))
+    if ok.any():
+        g[0] = np.where(ok, g[0], 0.0)
+    return g
+
+
 def read_out(outputs: dict[str, Any], box: CropBox | RegionBox, card: ModelCard, top_k: int | None = None) -> Readout:
     """One sample's outputs (rows of :meth:`service.runtime.Runtime.predict`) -> :class:`Readout`."""
     spec = card.spec()
@@ -112,6 +138,8 @@ def read_out(outputs: dict[str, Any], box: CropBox | RegionBox, card: ModelCard,
     # the maps of the padding are not the region's
     hm, wm = -(-box.out_h // round(stride)), -(-box.out_w // round(stride))
     maps = maps[:, :hm, :wm]
+    if box.raised is not None:
+        maps = rank_raised_first(maps, box.raised, round(stride))
     opts = card.decode_options()
     net_params, scores = decode_region_maps(
         maps,
@@ -146,4 +174,4 @@ def prepare_input(
         return preprocess(rgb, depth, card.spec())
     check_roi_allowed(roi, card.name, card.version, card.regions)
     box = region_box(roi, rgb.shape[0], rgb.shape[1], card.spec(), max_pixels)
-    return region_input(rgb, depth, box, card.spec()), box
+    return region_input(rgb, depth, box, card.spec())

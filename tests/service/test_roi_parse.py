@@ -167,13 +167,13 @@ def test_region_input_matches_the_default_crop_inside_it() -> None:
     depth = rng.uniform(0.5, 1.0, (480, 640)).astype(np.float32)
     crop = center_crop_box(480, 640, SPEC)
     box = region_box(Roi(False, crop.x0, crop.y0, crop.side, crop.side), 480, 640, SPEC, BIG)
-    x = region_input(rgb, depth, box, SPEC)
+    x, _ = region_input(rgb, depth, box, SPEC)
     assert x.shape == (3, 224, 224)  # 224 is already a multiple of 32
     from service.preprocess import preprocess
 
     want, _ = preprocess(rgb, depth, SPEC)
     np.testing.assert_array_equal(x, want)  # the default crop, asked for as a rectangle, is the default input
-    full = region_input(rgb, depth, region_box(Roi.whole(), 480, 640, SPEC, BIG), SPEC)
+    full, _ = region_input(rgb, depth, region_box(Roi.whole(), 480, 640, SPEC, BIG), SPEC)
     assert full.shape == (3, 352, 448)
     assert not full[:, 336:].any()  # the padding is the channel means (0 after normalisation)
 
