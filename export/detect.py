@@ -27,7 +27,7 @@ from service.inputs import check_depth_sent, decode_images
 from service.region import Roi
 from service.region_readout import prepare_input, read_out
 from service.runtime import ModelLoadError, OnnxRuntime
-from service.settings import Settings
+from service.settings import Settings, bundled_model_names
 
 
 def detect(
@@ -88,7 +88,11 @@ def get_args_parser() -> argparse.ArgumentParser:
         help="depth image (16-bit PNG in mm, float32 TIFF in m, or .npy); may be left out when the model's card "
         'says "depth": "optional"',
     )
-    p.add_argument("--model", default="default", help="MODEL.onnx (card beside it) or 'default' (the bundled model)")
+    p.add_argument(
+        "--model",
+        default="default",
+        help=f"MODEL.onnx (card beside it), or a bundled model's name: {', '.join(bundled_model_names())}",
+    )
     p.add_argument("--out", help="write the overlay PNG here")
     p.add_argument("--top-k", type=int, default=5, help="grasps to print and draw")
     p.add_argument("--depth-scale", type=float, default=None, help="metres per stored depth unit")

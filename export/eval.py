@@ -54,7 +54,7 @@ from service.preprocess import CropBox, crop_resize, normalize
 from service.region import RegionBox, Roi, check_roi_allowed, parse_roi_text
 from service.region_readout import prepare_input, read_out
 from service.runtime import ModelLoadError, OnnxRuntime
-from service.settings import DEFAULT_MODEL, Settings
+from service.settings import DEFAULT_MODEL, Settings, bundled_model_names, resolve_model_name
 from training.data.records import RGB_ONLY_SOURCES, DatasetError, GraspRecord, load_depth
 from training.data.sources import parse_source
 from training.intervals import format_ci, score
@@ -63,10 +63,15 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def resolve_model(model: str | Path | None) -> Path:
-    """``default`` (or nothing) -> the bundled model; else the path given."""
-    if model is None or str(model) == "default":
+    """Nothing -> the bundled default model; a bundled model's name (``default``, ``multi-object``) -> its file,
+    as ``grasp-serve --model`` reads it; else the path given (an unknown bare name: ``ModelLoadError`` listing
+    the bundled ones)."""
+    if model is None:
         return DEFAULT_MODEL
-    return Path(model)
+    try:
+        return resolve_model_name(Path(model))
+    except ValueError as exc:
+        raise ModelLoadError(str(exc)) from None
 
 
 def trained_images(card: ModelCard, repo: Path = REPO) -> set[Path] | None:
@@ -226,7 +231,11 @@ def get_args_parser() -> argparse.ArgumentParser:
         prog="grasp-eval",
         description="Evaluate an exported model through the service's runtime (rectangle metric, top grasp).",
     )
-    p.add_argument("--model", default="default", help="MODEL.onnx (card beside it) or 'default' (the bundled model)")
+    p.add_argument(
+        "--model",
+        default="default",
+        help=f"MODEL.onnx (card beside it), or a bundled model's name: {', '.join(bundled_model_names())}",
+    )
     p.add_argument("--data", required=True, help="dataset folder, Cornell, Jacquard or cornell-crops layout (detected)")
     p.add_argument("--json", help="write the summary (and per-image results) to this JSON file")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")

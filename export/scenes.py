@@ -27,7 +27,7 @@ from export.scenes_score import RuntimeDetector, in_fold, load_scenes, pooled, s
 from service.errors import BadInput
 from service.region import Roi, parse_roi_text
 from service.runtime import ModelLoadError, OnnxRuntime
-from service.settings import Settings
+from service.settings import Settings, bundled_model_names
 from training.data.records import DatasetError
 
 
@@ -80,7 +80,11 @@ def get_args_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("score", help="score a model on one set")
     s.add_argument("set", help="a set folder written by grasp-scenes build (OUT/offcentre or OUT/pairs)")
-    s.add_argument("--model", default="default", help="MODEL.onnx (card beside it) or 'default' (the bundled model)")
+    s.add_argument(
+        "--model",
+        default="default",
+        help=f"MODEL.onnx (card beside it), or a bundled model's name: {', '.join(bundled_model_names())}",
+    )
     s.add_argument(
         "--roi",
         type=roi_choice,
