@@ -12,7 +12,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from service.preprocess import PreprocessSpec
-from service.readout import DENSE_MIN_QUALITY, DENSE_NMS_RADIUS, DENSE_SUBPIXEL, HEADS
+from service.readout import DENSE_MIN_QUALITY, DENSE_NMS_RADIUS, DENSE_REGION_NMS_RADIUS, DENSE_SUBPIXEL, HEADS
 
 CARD_FORMAT = "grasp-model-card/1"
 
@@ -42,6 +42,12 @@ class DenseDecoding(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     nms_radius: int = Field(default=DENSE_NMS_RADIUS, ge=0, description="peak neighbourhood and NMS radius, map px")
+    #: Over a region or a whole frame ``top_k`` should span the objects in it, not five peaks on the best one:
+    #: 4 found 92.1 % of the objects of the two-object development frames in the top 5, against 86.2 % at 2
+    #: (docs/accuracy.md, "Ranking across objects"); the default crop keeps ``nms_radius``.
+    region_nms_radius: int = Field(
+        default=DENSE_REGION_NMS_RADIUS, ge=0, description="peak neighbourhood and NMS radius over a region, map px"
+    )
     min_quality: float = Field(default=DENSE_MIN_QUALITY, ge=0.0, le=1.0, description="weakest peak kept")
     subpixel: bool = Field(default=DENSE_SUBPIXEL, description="refine each peak's centre within its map pixel")
     #: where a grasp's category is read from the class map (service.region_readout.grasp_categories)
@@ -82,7 +88,7 @@ class ModelCard(BaseModel):
         """Keyword arguments of :func:`service.readout.decode_grasps` for this card's head."""
         if self.head != "dense":
             return {}
-        return (self.dense or DenseDecoding()).model_dump(exclude={"category_readout"})
+        return (self.dense or DenseDecoding()).model_dump(exclude={"category_readout", "region_nms_radius"})
 
     def check(self) -> ModelCard:
         if self.head not in HEADS:

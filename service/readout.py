@@ -37,6 +37,8 @@ GRASP_VALUES = 6
 DENSE_MAPS = 5
 #: Defaults of the card's ``dense`` entry (:class:`service.card.DenseDecoding`).
 DENSE_NMS_RADIUS = 2
+#: the same over a region or a whole frame (card ``dense.region_nms_radius``)
+DENSE_REGION_NMS_RADIUS = 4
 DENSE_MIN_QUALITY = 0.0
 DENSE_SUBPIXEL = True
 

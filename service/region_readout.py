@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service.arrays import F32, U8
-from service.card import ModelCard
+from service.card import DenseDecoding, ModelCard
 from service.depth import StoredDepth
 from service.formats import DEFAULT_MAX_PIXELS
 from service.geometry import FloatArray, params_to_corners
@@ -146,7 +146,7 @@ def read_out(outputs: dict[str, Any], box: CropBox | RegionBox, card: ModelCard,
         stride,
         spec.input_size,
         top_k,
-        nms_radius=opts.get("nms_radius", 2),
+        nms_radius=(card.dense or DenseDecoding()).region_nms_radius,
         min_quality=opts.get("min_quality", 0.0),
         subpixel=opts.get("subpixel", True),
     )

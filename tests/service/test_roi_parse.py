@@ -237,3 +237,20 @@ def test_card_options_and_checks(tmp_path: Path) -> None:
         ModelCard.model_validate({**raw, "head": "multigrasp", "grid": 7, "dense": None, "regions": False}).check()
     with pytest.raises(CardError, match="categories"):
         ModelCard.model_validate({**raw, "categories": []}).check()
+
+
+def test_a_region_suppresses_peaks_by_its_own_radius(tmp_path: Path) -> None:
+    from service.card import DenseDecoding
+    from service.region import RegionBox
+    from service.region_readout import read_out
+
+    card = load_card(make_region_model(tmp_path))
+    maps = np.zeros((5, 12, 24))
+    maps[1], maps[3], maps[4] = 1.0, 0.1, 0.1  # cos 2theta 1, height and width 0.1 of the input
+    maps[0, 5, 5], maps[0, 5, 8] = 0.9, 0.8  # two peaks 3 map pixels apart
+    box = RegionBox(0, 0, 96, 48, 96, 48, 96, 48)  # 1:1, map stride 4
+    assert card.dense is None or card.dense.region_nms_radius == 4
+    assert len(read_out({"grasp": maps}, box, card, top_k=5).params) == 1  # the default radius, 4: one grasp
+    narrow = card.model_copy(update={"dense": DenseDecoding(region_nms_radius=2)})
+    assert len(read_out({"grasp": maps}, box, narrow, top_k=5).params) == 2
+    assert "region_nms_radius" not in card.decode_options()  # the default crop's decoder keeps nms_radius
