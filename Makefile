@@ -50,9 +50,14 @@ $(SERVE_STAMP): $(SERVE_SRC)
 	$(SERVE_VENV)/bin/python -c "import importlib.util as u, sys; sys.exit('torch is in $(SERVE_VENV)' if u.find_spec('torch') else 0)"
 	touch $(SERVE_STAMP)
 
-# MALLOC_ARENA_MAX=2 as in the runtime image (docs/reliability.md, "Allocator"); a value in the environment wins.
+# The runtime image's allocator where it is installed (jemalloc: docs/reliability.md, "Allocator"; Debian and
+# Ubuntu: apt-get install libjemalloc2), else glibc's with MALLOC_ARENA_MAX=2; JEMALLOC= forces glibc's.
+JEMALLOC ?= $(firstword $(wildcard /usr/local/lib/libjemalloc.so.2 /usr/lib/x86_64-linux-gnu/libjemalloc.so.2 \
+	/usr/lib/aarch64-linux-gnu/libjemalloc.so.2 /usr/lib64/libjemalloc.so.2))
+ALLOCATOR_ENV = $(if $(JEMALLOC),LD_PRELOAD=$(JEMALLOC) MALLOC_CONF=background_thread:true,MALLOC_ARENA_MAX=$${MALLOC_ARENA_MAX:-2})
+
 serve: $(SERVE_STAMP)
-	MALLOC_ARENA_MAX=$${MALLOC_ARENA_MAX:-2} $(SERVE_VENV)/bin/grasp-serve $(SERVE_ARGS)
+	$(ALLOCATOR_ENV) $(SERVE_VENV)/bin/grasp-serve $(SERVE_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.preprocess_bench
@@ -69,11 +74,11 @@ model-bench: $(STAMP)
 # docs/reliability.md: 10 min at ~70% of measured capacity (HTTP, gRPC unary and streams, cancelled streams,
 # mid-request disconnects); prints requests, RSS slope, fds and threads. CI runs 60 s (tests/service/test_soak.py).
 soak: $(STAMP)
-	$(BIN)/python -m bench.soak soak --duration $(or $(SOAK_DURATION),600) $(SOAK_ARGS)
+	$(BIN)/python -m bench.soak soak --duration $(or $(SOAK_DURATION),600) $(if $(JEMALLOC),--jemalloc $(JEMALLOC)) $(SOAK_ARGS)
 
 # Open loop at ~2x measured capacity, then recovery (CI: tests/service/test_overload.py, 30 s, at 1.5x).
 overload: $(STAMP)
-	$(BIN)/python -m bench.soak overload --duration $(or $(OVERLOAD_DURATION),30) $(OVERLOAD_ARGS)
+	$(BIN)/python -m bench.soak overload --duration $(or $(OVERLOAD_DURATION),30) $(if $(JEMALLOC),--jemalloc $(JEMALLOC)) $(OVERLOAD_ARGS)
 
 clean:
 	rm -rf $(VENV) $(SERVE_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

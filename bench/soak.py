@@ -566,6 +566,15 @@ def main(argv: list[str] | None = None) -> int:
         "--env", action="append", default=[], metavar="NAME=VALUE", help="extra server environment (A/B runs)"
     )
     ap.add_argument(
+        "--jemalloc",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="run the server on jemalloc (LD_PRELOAD=PATH, MALLOC_CONF=background_thread:true), as the runtime "
+        "image does (make soak passes it when libjemalloc.so.2 is installed); without it glibc's malloc with "
+        "MALLOC_ARENA_MAX=2",
+    )
+    ap.add_argument(
         "--tracemalloc",
         type=int,
         default=0,
@@ -583,12 +592,19 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.tracemalloc and args.mode != "soak":
         ap.error("--tracemalloc is for soak runs")
-    # MALLOC_ARENA_MAX=2 as the runtime image and the Kubernetes pod run the server (docs/reliability.md, the
-    # A/B that chose it); --env MALLOC_ARENA_MAX=8 measures glibc's default on 2 cores.
+    if args.jemalloc is not None and not args.jemalloc.is_file():
+        ap.error(f"--jemalloc {args.jemalloc}: no such file (Debian and Ubuntu: apt-get install libjemalloc2)")
+    # The runtime image's allocator (docs/reliability.md, "Allocator"), or glibc's with two arenas (the A/B of
+    # 2026-12-21 chose it over glibc's default; --env MALLOC_ARENA_MAX=8 measures that default on 2 cores).
+    allocator = (
+        {"LD_PRELOAD": str(args.jemalloc), "MALLOC_CONF": "background_thread:true"}
+        if args.jemalloc is not None
+        else {"MALLOC_ARENA_MAX": "2"}
+    )
     env = {
         "GRASP_MAX_QUEUE": "32",
         "GRASP_REQUEST_TIMEOUT_MS": "2000",
-        "MALLOC_ARENA_MAX": "2",
+        **allocator,
         **extra_env(args.env),
     }
     server = Server(args.model, env, tracemalloc_frames=args.tracemalloc)
