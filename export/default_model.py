@@ -58,7 +58,7 @@ from export.exporter import export_checkpoint, sha256_of
 from export.int8_cv import INT8_MAX_LOSS, calibration_inputs
 from export.onnx_export import ExportError
 from service.card import card_path_for, load_card, save_card
-from training.args import add_train_args
+from training.args import RECIPE_MODEL, add_train_args
 from training.data.sources import parse_sources
 from training.models import completed_epochs
 from training.soup import train_soup
@@ -74,7 +74,7 @@ CV_RUNS = ("cornell-object", "jacquard-object", "cornell-image")
 #: ``--precision`` is the training's as ``--train-precision`` (``--precision`` picks the bundled model's)
 RECIPE_OPTIONS = (
     "--layout", "--normalization", "--depth-mode", "--views", "--depth-dropout", "--depth-cutout",
-    "--freeze-blocks", "--batch-size", "--lr", "--precision",
+    "--freeze-blocks", "--batch-size", "--lr", "--precision", "--freeze-backbone", "--head-channels",
 )  # fmt: skip
 
 
@@ -121,8 +121,17 @@ def recipe_args(a: argparse.Namespace) -> list[str]:
         "--head", "dense", "--layout", a.layout, "--normalization", a.normalization, "--depth-mode", a.depth_mode,
         "--optimizer", "adamw", "--lr", str(a.lr), "--weight-decay", "1e-4", "--backbone-lr-scale", "0.3",
         "--batch-size", str(a.batch_size), "--freeze-blocks", str(a.freeze_blocks), "--precision", a.train_precision,
-        "--max-rotation", "180", "--max-translation", "50",
+        "--max-rotation", "180", "--max-translation", "50", *_model_args(a),
     ]  # fmt: skip
+
+
+def _model_args(a: argparse.Namespace) -> list[str]:
+    """The encoder frozen and the decoder's width, spelt out only where they differ from grasp-train's defaults
+    (so that the recipes' recorded commands stay as they were): ``multi-object`` sets both."""
+    out = ["--freeze-backbone"] if a.freeze_backbone else []
+    if a.head_channels != RECIPE_MODEL.head_channels:
+        out += ["--head-channels", str(a.head_channels)]
+    return out
 
 
 def warmup_args(a: argparse.Namespace, init: Path, crops: Path) -> list[str]:

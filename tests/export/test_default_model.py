@@ -123,3 +123,29 @@ def test_print_cv_args_prints_what_the_recipe_runs(tmp_path: Path, capsys: pytes
     printed = main(recipe_parser().parse_args([*argv, "--print-cv-args"]))["cv_args"]
     assert capsys.readouterr().out.splitlines() == printed
     assert ran == [[*printed, "--out", str(tmp_path / "cv-joint")]]
+
+
+def test_a_frozen_encoder_and_a_wider_decoder_reach_every_stage_and_the_cv(tmp_path: Path) -> None:
+    # multi-object's recipe: --freeze-backbone --head-channels 128 in each stage, as in its joint CV.
+    from export.default_model import Runners, build
+    from export.default_model import get_args_parser as recipe_parser
+    from training.cv import get_args_parser as cv_parser
+    from training.train import get_args_parser as train_parser
+
+    trains: list[Any] = []
+    cvs: list[Any] = []
+
+    def train(out: Path, argv: list[str], epochs: int) -> Path:
+        trains.append(train_parser().parse_args([*argv, "--epochs", str(epochs), "--out", str(out)]))
+        return out / "last.pt"
+
+    def cv(argv: list[str]) -> dict[str, Any]:
+        cvs.append(cv_parser().parse_args(argv))
+        return {"results": {}}
+
+    flags = ["--freeze-backbone", "--head-channels", "128"]
+    a = recipe_parser().parse_args(["--work", str(tmp_path), "--data", "DATA", "--cv", "--until", "final", *flags])
+    build(a, Runners(train=train, cv=cv))
+    assert len(trains) == 3 and len(cvs) == 1
+    for run in (*trains, *cvs):
+        assert run.freeze_backbone and run.head_channels == 128
