@@ -18,6 +18,13 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
+# jemalloc for grasp-serve (LD_PRELOAD in the serving stages): glibc's malloc kept the server's transient frame
+# buffers after load (docs/reliability.md, "Allocator"). The fixed path works on amd64 and arm64 alike.
+SHELL ["/bin/bash", "-o", "pipefail", "-c"]
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libjemalloc2=5.3.0-1 \
+    && rm -rf /var/lib/apt/lists/* \
+    && ln -s "$(dpkg -L libjemalloc2 | grep '/libjemalloc.so.2$')" /usr/local/lib/libjemalloc.so.2
 # The account both images run as: no login, no home.
 RUN groupadd --system --gid 10001 grasp \
     && useradd --system --uid 10001 --gid grasp --no-create-home --home-dir /nonexistent \
@@ -98,13 +105,14 @@ COPY --from=build /opt/venv /opt/venv
 # /models: mount your own MODEL.onnx + MODEL.json here and set GRASP_MODEL=/models/MODEL.onnx;
 # without GRASP_MODEL the bundled default model is served.
 RUN mkdir /models && chown grasp:grasp /models
-# MALLOC_ARENA_MAX=2: glibc's per-thread malloc arenas held the server's transient buffers; with two, a
-# 180 s soak started 33 MiB lower and ended 5 MiB above its start instead of 28 (docs/reliability.md).
+# jemalloc with its background purging thread: after the 25-minute soak RSS came back to its start, where glibc's
+# malloc (even with MALLOC_ARENA_MAX=2) kept a swing of 86 MiB (docs/reliability.md, "Allocator").
 ENV PATH=/opt/venv/bin:$PATH \
     GRASP_HOST=0.0.0.0 \
     GRASP_HTTP_PORT=8000 \
     GRASP_GRPC_PORT=50051 \
-    MALLOC_ARENA_MAX=2
+    LD_PRELOAD=/usr/local/lib/libjemalloc.so.2 \
+    MALLOC_CONF=background_thread:true
 USER 10001:10001
 EXPOSE 8000 50051
 # Ready = model loaded and warmed (GET /readyz answers 200); the port follows GRASP_HTTP_PORT.

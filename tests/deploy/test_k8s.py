@@ -28,7 +28,7 @@ K8S = REPO / "deploy" / "k8s"
 FLEET = K8S / "overlays" / "fleet"
 SCHEMA_VERSION = "1.32.0"
 # Peak RSS of grasp-serve on the bundled model under load (docs/deployment.md, "Kubernetes"), MiB.
-MEASURED_PEAK_MIB = 463
+MEASURED_PEAK_MIB = 425  # the 1500 s soak on jemalloc, 2026-12-22
 
 
 def _kubectl() -> str:

@@ -65,15 +65,13 @@ spec:
               value: "2"
             - name: GRASP_SHUTDOWN_GRACE_S
               value: "10"
-            # glibc malloc arenas: two measured lower and flatter RSS than the default (docs/reliability.md)
-            - name: MALLOC_ARENA_MAX
-              value: "2"
-          # Measured (docs/reliability.md, the 1500 s soak of 2026-12-22): RSS 374 MiB at start on the bundled model,
-          # 505 MiB peak under load, 430 MiB after it; the request is that peak plus a quarter, the limit twice it.
+          # The image runs grasp-serve on jemalloc (Dockerfile, LD_PRELOAD). Measured (docs/reliability.md, the 1500 s
+          # soak on jemalloc of 2026-12-22): RSS 363 MiB at start on the bundled model, 425 MiB peak under load, 370 MiB
+          # after it; the request is that peak plus a quarter, the limit more than twice it.
           resources:
             requests:
               cpu: "1"
-              memory: 640Mi
+              memory: 544Mi
             limits:
               cpu: "2"
               memory: 1Gi
