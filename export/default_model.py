@@ -330,8 +330,11 @@ def _export(
     _progress("stage 4: export")
     cross_validation = {name: _cv_summary(r) for name, r in cv_reports.items()} or None
     version = a.version or dt.date.today().isoformat().replace("-", ".")
+    wide = a.head_channels != RECIPE_MODEL.head_channels
+    decoder = f"a {a.head_channels}-channel decoder" if wide else "a light decoder"
+    encoder = "a frozen" if a.freeze_backbone else "a fine-tuned"
     desc = (
-        "Dense (pixel-wise) grasp maps and a category map from a light decoder over a fine-tuned ImageNet "
+        f"Dense (pixel-wise) grasp maps and a category map from {decoder} over {encoder} ImageNet "
         f"EfficientNet-Lite0 ({a.layout.upper()} input, depth as "
         f"{'height above the table' if a.depth_mode == 'table' else 'range'}); depth optional: "
     )
