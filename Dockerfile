@@ -18,7 +18,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
-# jemalloc for grasp-serve (LD_PRELOAD in the serving stages): glibc's malloc kept the server's transient frame
+# jemalloc for grasp-serve (LD_PRELOAD in the runtime stage): glibc's malloc kept the server's transient frame
 # buffers after load (docs/reliability.md, "Allocator"). The fixed path works on amd64 and arm64 alike.
 SHELL ["/bin/bash", "-o", "pipefail", "-c"]
 RUN apt-get update \

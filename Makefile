@@ -55,6 +55,7 @@ $(SERVE_STAMP): $(SERVE_SRC)
 JEMALLOC ?= $(firstword $(wildcard /usr/local/lib/libjemalloc.so.2 /usr/lib/x86_64-linux-gnu/libjemalloc.so.2 \
 	/usr/lib/aarch64-linux-gnu/libjemalloc.so.2 /usr/lib64/libjemalloc.so.2))
 ALLOCATOR_ENV = $(if $(JEMALLOC),LD_PRELOAD=$(JEMALLOC) MALLOC_CONF=background_thread:true,MALLOC_ARENA_MAX=$${MALLOC_ARENA_MAX:-2})
+SOAK_ALLOCATOR = $(if $(JEMALLOC),--jemalloc $(JEMALLOC))
 
 serve: $(SERVE_STAMP)
 	$(ALLOCATOR_ENV) $(SERVE_VENV)/bin/grasp-serve $(SERVE_ARGS)
@@ -74,11 +75,11 @@ model-bench: $(STAMP)
 # docs/reliability.md: 10 min at ~70% of measured capacity (HTTP, gRPC unary and streams, cancelled streams,
 # mid-request disconnects); prints requests, RSS slope, fds and threads. CI runs 60 s (tests/service/test_soak.py).
 soak: $(STAMP)
-	$(BIN)/python -m bench.soak soak --duration $(or $(SOAK_DURATION),600) $(if $(JEMALLOC),--jemalloc $(JEMALLOC)) $(SOAK_ARGS)
+	$(BIN)/python -m bench.soak soak --duration $(or $(SOAK_DURATION),600) $(SOAK_ALLOCATOR) $(SOAK_ARGS)
 
 # Open loop at ~2x measured capacity, then recovery (CI: tests/service/test_overload.py, 30 s, at 1.5x).
 overload: $(STAMP)
-	$(BIN)/python -m bench.soak overload --duration $(or $(OVERLOAD_DURATION),30) $(if $(JEMALLOC),--jemalloc $(JEMALLOC)) $(OVERLOAD_ARGS)
+	$(BIN)/python -m bench.soak overload --duration $(or $(OVERLOAD_DURATION),30) $(SOAK_ALLOCATOR) $(OVERLOAD_ARGS)
 
 clean:
 	rm -rf $(VENV) $(SERVE_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

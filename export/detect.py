@@ -19,7 +19,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from export.eval import resolve_model, roi_arg
+from export.eval import MODEL_HELP, resolve_model, roi_arg
 from service.draw import draw_grasps
 from service.errors import ServiceError
 from service.geometry import params_to_corners
@@ -27,7 +27,7 @@ from service.inputs import check_depth_sent, decode_images
 from service.region import Roi
 from service.region_readout import prepare_input, read_out
 from service.runtime import ModelLoadError, OnnxRuntime
-from service.settings import Settings, bundled_model_names
+from service.settings import Settings
 
 
 def detect(
@@ -91,7 +91,7 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--model",
         default="default",
-        help=f"MODEL.onnx (card beside it), or a bundled model's name: {', '.join(bundled_model_names())}",
+        help=MODEL_HELP,
     )
     p.add_argument("--out", help="write the overlay PNG here")
     p.add_argument("--top-k", type=int, default=5, help="grasps to print and draw")

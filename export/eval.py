@@ -62,6 +62,10 @@ from training.intervals import format_ci, score
 REPO = Path(__file__).resolve().parents[1]
 
 
+#: ``--model``'s help in the offline tools that read a model as :func:`resolve_model` does
+MODEL_HELP = f"MODEL.onnx (card beside it), or a bundled model's name: {', '.join(bundled_model_names())}"
+
+
 def resolve_model(model: str | Path | None) -> Path:
     """Nothing -> the bundled default model; a bundled model's name (``default``, ``multi-object``) -> its file,
     as ``grasp-serve --model`` reads it; else the path given (an unknown bare name: ``ModelLoadError`` listing
@@ -234,7 +238,7 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--model",
         default="default",
-        help=f"MODEL.onnx (card beside it), or a bundled model's name: {', '.join(bundled_model_names())}",
+        help=MODEL_HELP,
     )
     p.add_argument("--data", required=True, help="dataset folder, Cornell, Jacquard or cornell-crops layout (detected)")
     p.add_argument("--json", help="write the summary (and per-image results) to this JSON file")

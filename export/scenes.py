@@ -21,13 +21,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from export.eval import REPO, resolve_model, trained_images
+from export.eval import MODEL_HELP, REPO, resolve_model, trained_images
 from export.scenes_build import KINDS, BuildConfig, build
 from export.scenes_score import RuntimeDetector, in_fold, load_scenes, pooled, score_rows, seen_objects
 from service.errors import BadInput
 from service.region import Roi, parse_roi_text
 from service.runtime import ModelLoadError, OnnxRuntime
-from service.settings import Settings, bundled_model_names
+from service.settings import Settings
 from training.data.records import DatasetError
 
 
@@ -83,7 +83,7 @@ def get_args_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--model",
         default="default",
-        help=f"MODEL.onnx (card beside it), or a bundled model's name: {', '.join(bundled_model_names())}",
+        help=MODEL_HELP,
     )
     s.add_argument(
         "--roi",
